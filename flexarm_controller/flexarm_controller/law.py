@@ -1,0 +1,168 @@
+"""The control laws of Arteaga Pérez (1996), section 3, as discrete-time controllers.
+
+Law "3.1" (Satz 3.1): torque Gl. (3.23), desired elastic trajectory Gl. (3.24) (corrected: the
+first term is Lambda_d (delta' - delta_d'), SPEC section 6), delta_d(0) = delta_d'(0) = 0 (3.25).
+Law "3.2" (Satz 3.2): the same torque, delta_d from Gl. (3.57) with the robust term f of (3.56).
+
+Both are written through the report's full-vector form (3.8),
+
+    u = n + H q_r'' + w,   n = C q' + K_e q + D q' + g,   w = -(C + D + K_p) s - K_e q~,
+
+whose elastic rows (u_delta = 0, plus D_Delta delta_d' + f for law 3.2) are solved for delta_d''
+and whose rigid rows are the torque (3.23). Two discretizations of the sample period h:
+
+``direct``   the report's continuous law evaluated once per sample (w as is). With the report's
+             gains it is stable only for h below ~0.14 ms (SPEC section 7).
+``sampled``  w replaced by H (H + h G)^-1 w, G = C + D + K_p: the feedback is treated implicitly
+             over the sample (backward Euler of H s' = -G s), so the stiff closed-loop mode
+             (~ -1.48e4 1/s) is damped instead of amplified at 1 kHz; it tends to ``direct`` as
+             h -> 0.
+
+delta_d and delta_d' are the controller's state, advanced by semi-implicit Euler
+(delta_d' += h delta_d'', then delta_d += h delta_d').
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from flexarm_msgs_cfg.kernels import (N, NE, cholesky_solve, coriolis_matrix, coriolis_times,
+                                      gravity, mass_matrix)
+
+LAWS = {"3.1": 0, "3.2": 1}
+DISCRETIZATIONS = {"direct": 0, "sampled": 1}
+
+# layout of the internals vector returned by `control_step`
+I_S = slice(0, 6)            # s = q~' + Lambda q~                       (3.7)
+I_QT = slice(6, 12)          # q~ = q - q_d                              (3.2)
+I_F = slice(12, 16)          # f of (3.56) (zero for law 3.1)
+I_DDD = slice(16, 20)        # delta_d''                                 (3.24)/(3.57)
+N_INTERNALS = 20
+
+STATUS_OK, STATUS_NOT_PD = 0, 1
+
+
+@njit(cache=True)
+def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampled, h,
+                 t, q, qd, traj, delta_d, ddelta_d, tau, internals, w):
+    """One controller sample: torque (3.23) and delta_d'' from (3.24) or (3.57).
+
+    traj = [theta_d (2), theta_d' (2), theta_d'' (2)] at t. delta_d, ddelta_d are the controller
+    state at t; they are advanced in place to t + h. ``w`` is a (6, 6, 6) work buffer.
+    Returns STATUS_NOT_PD if H(q) (or H + h G) is not positive definite (a limit of the model).
+    """
+    Hm, T1, Cm, L, M, Ht = w[0], w[1], w[2], w[3], w[4], w[5]
+    v = np.empty((10, N))
+    qt, qtd, qrd, s, nvec, wv, Wv, grav, tmp, qrdd = (v[0], v[1], v[2], v[3], v[4], v[5], v[6],
+                                                      v[7], v[8], v[9])
+    # errors (3.2)-(3.7); q_d = [theta_d, delta_d]
+    for i in range(N):
+        if i < 2:
+            qdes, qdes_d = traj[i], traj[2 + i]
+        else:
+            qdes, qdes_d = delta_d[i - 2], ddelta_d[i - 2]
+        qt[i] = q[i] - qdes
+        qtd[i] = qd[i] - qdes_d
+        qrd[i] = qdes_d - Lam[i] * qt[i]
+        s[i] = qtd[i] + Lam[i] * qt[i]
+    mass_matrix(A0, A1, B, q, Hm, T1)
+    s2 = math.sin(q[1])
+    gravity(gc, q, grav)
+    # n = C q' + K_e q + D q' + g ; w = -(C + D + K_p) s - K_e q~
+    coriolis_times(B, s2, T1, qd, qd, nvec, M, tmp)
+    coriolis_times(B, s2, T1, qd, s, wv, M, tmp)
+    for i in range(N):
+        nvec[i] += K_e[i] * q[i] + D[i] * qd[i] + grav[i]
+        wv[i] = -wv[i] - (D[i] + K_p[i]) * s[i] - K_e[i] * qt[i]
+    if sampled:
+        # W = H (H + h G)^-1 w with G = C + D + K_p
+        coriolis_matrix(B, s2, T1, qd, Cm, tmp)
+        for i in range(N):
+            for j in range(N):
+                Ht[i, j] = Hm[i, j] + h * Cm[i, j]
+            Ht[i, i] += h * (D[i] + K_p[i])
+        # H + hG is not symmetric (C is not); solve by Gaussian elimination with pivoting
+        if not _solve_general(Ht, wv, tmp, M):
+            return STATUS_NOT_PD
+        for i in range(N):
+            acc = 0.0
+            for j in range(N):
+                acc += Hm[i, j] * tmp[j]
+            Wv[i] = acc
+    else:
+        for i in range(N):
+            Wv[i] = wv[i]
+    # theta_r'' = theta_d'' - Lambda_theta theta~'
+    for i in range(2):
+        qrdd[i] = traj[4 + i] - Lam[i] * qtd[i]
+    # elastic rows: H_dd delta_r'' = -[n_d + H_dt theta_r'' + W_d (+ D_Delta delta_d' + f)]
+    rhs = np.empty(NE)
+    f = np.zeros(NE)
+    for k in range(NE):
+        i = 2 + k
+        acc = nvec[i] + Wv[i] + Hm[i, 0] * qrdd[0] + Hm[i, 1] * qrdd[1]
+        if law == 1:
+            # (3.56): f = -delta_d' d (delta_d' s_delta) / (|delta_d' s_delta| + eps e^(-beta t))
+            p = ddelta_d[k] * s[i]
+            f[k] = -ddelta_d[k] * D_Delta[k] * p / (abs(p) + eps[k] * math.exp(-beta[k] * t))
+            acc += D_Delta[k] * ddelta_d[k] + f[k]
+        rhs[k] = acc
+    for a in range(NE):
+        for b in range(NE):
+            Ht[a, b] = Hm[2 + a, 2 + b]
+    ddr = np.empty(NE)
+    if not cholesky_solve(Ht, rhs, ddr, L, NE):
+        return STATUS_NOT_PD
+    for k in range(NE):
+        ddr[k] = -ddr[k]                       # delta_r''
+        qrdd[2 + k] = ddr[k]
+    # torque (3.23): rigid rows of n + H q_r'' + W
+    for i in range(2):
+        acc = nvec[i] + Wv[i]
+        for j in range(N):
+            acc += Hm[i, j] * qrdd[j]
+        tau[i] = acc
+    for i in range(N):
+        internals[i] = s[i]
+        internals[6 + i] = qt[i]
+    for k in range(NE):
+        dd = ddr[k] + Lam[2 + k] * qtd[2 + k]  # delta_d'' = delta_r'' + Lambda_d delta~'
+        internals[12 + k] = f[k]
+        internals[16 + k] = dd
+        ddelta_d[k] += h * dd                   # semi-implicit Euler
+        delta_d[k] += h * ddelta_d[k]
+    return STATUS_OK
+
+
+@njit(cache=True)
+def _solve_general(A, b, x, work):
+    """Solve A x = b (6x6) by Gaussian elimination with partial pivoting; False if singular."""
+    for i in range(N):
+        for j in range(N):
+            work[i, j] = A[i, j]
+        x[i] = b[i]
+    for c in range(N):
+        p = c
+        big = abs(work[c, c])
+        for r in range(c + 1, N):
+            if abs(work[r, c]) > big:
+                big, p = abs(work[r, c]), r
+        if not big > 0.0:
+            return False
+        if p != c:
+            for j in range(N):
+                work[c, j], work[p, j] = work[p, j], work[c, j]
+            x[c], x[p] = x[p], x[c]
+        for r in range(c + 1, N):
+            m = work[r, c] / work[c, c]
+            for j in range(c, N):
+                work[r, j] -= m * work[c, j]
+            x[r] -= m * x[c]
+    for r in range(N - 1, -1, -1):
+        a = x[r]
+        for j in range(r + 1, N):
+            a -= work[r, j] * x[j]
+        x[r] = a / work[r, r]
+    return True

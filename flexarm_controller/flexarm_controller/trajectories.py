@@ -1,0 +1,150 @@
+"""Joint trajectories theta_d(t) with theta_d'(t), theta_d''(t).
+
+Constant (Gl. 3.51), sine (Gl. 3.53: theta_d = offset + amplitude sin(omega t + phase)), a table
+(piecewise-cubic Hermite through given samples; velocities and accelerations taken from the table
+when given, else from finite differences), or any Python function returning the three vectors.
+The first three are compiled (`traj_eval`) so the offline loop can run without Python per step.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from numba import njit
+
+from flexarm_msgs_cfg.params import ParameterError, Section
+
+KIND_CONSTANT, KIND_SINE, KIND_TABLE = 0, 1, 2
+
+
+@njit(cache=True)
+def traj_eval(kind, P, tt, tab, t, out):
+    """out = [theta_d (2), theta_d' (2), theta_d'' (2)] at time t."""
+    if kind == KIND_CONSTANT:
+        for i in range(2):
+            out[i] = P[i]
+            out[2 + i] = 0.0
+            out[4 + i] = 0.0
+    elif kind == KIND_SINE:
+        for i in range(2):
+            off, amp, om, ph = P[i], P[2 + i], P[4 + i], P[6 + i]
+            a = om * t + ph
+            out[i] = off + amp * math.sin(a)
+            out[2 + i] = amp * om * math.cos(a)
+            out[4 + i] = -amp * om * om * math.sin(a)
+    else:
+        n = tt.shape[0]
+        if t <= tt[0]:
+            k = 0
+            t = tt[0]
+        elif t >= tt[n - 1]:
+            k = n - 2
+            t = tt[n - 1]
+        else:
+            k = np.searchsorted(tt, t) - 1
+        dt = tt[k + 1] - tt[k]
+        u = (t - tt[k]) / dt
+        # cubic Hermite on position (with tabulated velocity), linear on acceleration
+        h00 = 2 * u ** 3 - 3 * u ** 2 + 1
+        h10 = u ** 3 - 2 * u ** 2 + u
+        h01 = -2 * u ** 3 + 3 * u ** 2
+        h11 = u ** 3 - u ** 2
+        d00 = (6 * u ** 2 - 6 * u) / dt
+        d10 = 3 * u ** 2 - 4 * u + 1
+        d01 = (-6 * u ** 2 + 6 * u) / dt
+        d11 = 3 * u ** 2 - 2 * u
+        for i in range(2):
+            p0, p1 = tab[k, i], tab[k + 1, i]
+            v0, v1 = tab[k, 2 + i], tab[k + 1, 2 + i]
+            out[i] = h00 * p0 + h10 * dt * v0 + h01 * p1 + h11 * dt * v1
+            out[2 + i] = d00 * p0 + d10 * v0 + d01 * p1 + d11 * v1
+            out[4 + i] = (1 - u) * tab[k, 4 + i] + u * tab[k + 1, 4 + i]
+
+
+class Trajectory:
+    """theta_d(t): ``traj(t) -> array of 6`` = [theta_d, theta_d', theta_d'']."""
+
+    def __init__(self, kind: int, P, tt=None, tab=None, func: Callable | None = None,
+                 description: str = ""):
+        self.kind = kind
+        self.P = np.ascontiguousarray(P, dtype=float)
+        self.tt = np.ascontiguousarray(tt if tt is not None else np.zeros(2), dtype=float)
+        self.tab = np.ascontiguousarray(tab if tab is not None else np.zeros((2, 6)), dtype=float)
+        self.func = func
+        self.description = description
+
+    @property
+    def compiled(self) -> bool:
+        """True when the trajectory can be evaluated inside compiled loops."""
+        return self.func is None
+
+    def __call__(self, t: float, out: np.ndarray | None = None) -> np.ndarray:
+        out = np.empty(6) if out is None else out
+        if self.func is not None:
+            th, dth, ddth = self.func(t)
+            out[0:2], out[2:4], out[4:6] = th, dth, ddth
+            if not np.all(np.isfinite(out)):
+                raise ValueError(f"trajectory function returned non-finite values at t={t}: {out}")
+        else:
+            traj_eval(self.kind, self.P, self.tt, self.tab, float(t), out)
+        return out
+
+    # ---- constructors ---------------------------------------------------------------------
+    @classmethod
+    def constant(cls, theta_d) -> "Trajectory":
+        """Gl. (3.51): a step to theta_d at t = 0."""
+        return cls(KIND_CONSTANT, np.asarray(theta_d, float),
+                   description=f"constant {np.degrees(theta_d).round(6).tolist()} deg")
+
+    @classmethod
+    def sine(cls, offset, amplitude, omega, phase=(0.0, 0.0)) -> "Trajectory":
+        """Gl. (3.53): theta_d = offset + amplitude sin(omega t + phase)."""
+        P = np.concatenate([offset, amplitude, omega, phase]).astype(float)
+        return cls(KIND_SINE, P, description="sine")
+
+    @classmethod
+    def table(cls, t, theta, dtheta=None, ddtheta=None) -> "Trajectory":
+        """Through samples (t_k, theta_k); missing rates from finite differences (np.gradient)."""
+        t = np.asarray(t, float)
+        theta = np.asarray(theta, float).reshape(len(t), 2)
+        if len(t) < 2 or not np.all(np.diff(t) > 0) or not np.all(np.isfinite(theta)):
+            raise ParameterError("trajectory table: needs >= 2 rows, strictly increasing t and "
+                                 "finite values")
+        dtheta = np.gradient(theta, t, axis=0) if dtheta is None else np.asarray(dtheta, float)
+        ddtheta = np.gradient(dtheta, t, axis=0) if ddtheta is None else np.asarray(ddtheta, float)
+        tab = np.hstack([theta, dtheta.reshape(-1, 2), ddtheta.reshape(-1, 2)])
+        return cls(KIND_TABLE, np.zeros(1), t, tab, description=f"table of {len(t)} rows")
+
+    @classmethod
+    def function(cls, func: Callable) -> "Trajectory":
+        """Any Python function t -> (theta_d, theta_d', theta_d'')."""
+        return cls(-1, np.zeros(1), func=func, description=getattr(func, "__name__", "function"))
+
+
+def trajectory_from_config(sec: Section, base: Path | None = None) -> Trajectory:
+    """Build a trajectory from a scenario's ``trajectory`` section (angles with units)."""
+    kind = sec.string("kind", choices={"constant", "sine", "table"})
+    if kind == "constant":
+        return Trajectory.constant(sec.vector("theta_d", 2, unit="angle"))
+    if kind == "sine":
+        return Trajectory.sine(sec.vector("offset", 2, unit="angle"),
+                               sec.vector("amplitude", 2, unit="angle"),
+                               sec.vector("omega", 2), sec.vector("phase", 2, [0.0, 0.0]))
+    # table: a CSV with columns t, theta_d1, theta_d2 [, dtheta_d1, dtheta_d2 [, ddtheta_d1, ddtheta_d2]]
+    fname = Path(sec.string("file"))
+    if not fname.is_absolute() and base is not None:
+        fname = base / fname
+    try:
+        data = np.loadtxt(fname, delimiter=",", comments="#", ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise ParameterError(f"{sec.source}{sec.path}.file: cannot read table {str(fname)!r}: {exc}")
+    scale = math.pi / 180 if sec.string("unit", "rad", choices={"rad", "deg"}) == "deg" else 1.0
+    if data.shape[1] not in (3, 5, 7):
+        raise ParameterError(f"{sec.source}{sec.path}.file: {fname} has {data.shape[1]} columns, "
+                             "expected 3, 5 or 7")
+    cols = data[:, 1:] * scale
+    return Trajectory.table(data[:, 0], cols[:, 0:2],
+                            cols[:, 2:4] if data.shape[1] >= 5 else None,
+                            cols[:, 4:6] if data.shape[1] >= 7 else None)

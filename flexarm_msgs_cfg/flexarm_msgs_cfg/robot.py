@@ -1,0 +1,248 @@
+"""The robot description: appendix 6 of Arteaga Pérez (1996), Gl. (2.11)-(2.15).
+
+    H(q) q'' + C(q, q') q' + K_e q + D q' + g(q) = u,   q = [theta1, theta2, d11, d12, d21, d22]
+
+`load_robot` validates the YAML file once and derives every constant once (the coefficients
+m_111 ... m_661, t_11 ... t_32, g_11 ... g_61, K, D). The mass matrix has the structure
+
+    H(q) = A0 + cos(theta2) A1 + sin(theta2) * sum_k delta_k B_k        (k over the 4 modes)
+
+(every entry of appendix 6 is of this form), so the derivatives the Christoffel symbols need are
+constant matrices too. The methods of `RobotModel` are the readable numpy reference; the compiled
+kernels in `flexarm_msgs_cfg.kernels` evaluate the same formulas fast and are tested against them.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .params import ParameterError, Section, find_config, load_yaml
+
+N_RIGID, N_ELASTIC = 2, 4
+N = N_RIGID + N_ELASTIC
+JOINT_NAMES = ("joint1", "joint2")
+MODE_NAMES = ("link1_mode1", "link1_mode2", "link2_mode1", "link2_mode2")
+COORD_NAMES = JOINT_NAMES + MODE_NAMES
+DEFAULT_ROBOT = "robot_appendix6.yaml"
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    rho: float
+    l: float
+    d: float
+    M: float
+    Mh: float
+    Jo: float
+    Jh: float
+    EI: float
+    phi_e: tuple
+    dphi_e: tuple
+    v: tuple
+    w: tuple
+    f_mode: tuple
+
+
+def _read_link(sec: Section) -> LinkParams:
+    pos = dict(positive=True)
+    return LinkParams(
+        rho=sec.number("rho", **pos), l=sec.number("l", **pos), d=sec.number("d", **pos),
+        M=sec.number("M", **pos), Mh=sec.number("Mh", **pos), Jo=sec.number("Jo", **pos),
+        Jh=sec.number("Jh", **pos), EI=sec.number("EI", **pos),
+        phi_e=tuple(sec.vector("phi_e", 2)), dphi_e=tuple(sec.vector("dphi_e", 2)),
+        v=tuple(sec.vector("v", 2)), w=tuple(sec.vector("w", 2)),
+        f_mode=tuple(sec.vector("f_mode", 2, positive=True)))
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """Frozen model constants (cf. Pinocchio's Model): derived once, never per evaluation."""
+
+    name: str
+    source: str
+    gravity: float
+    link1: LinkParams
+    link2: LinkParams
+    Mp: float
+    Jp: float
+    structural_factor: float
+    delta_bound: float
+    coef: dict = field(repr=False)        # m_111 ..., t_11 ..., g_11 ... by their report names
+    A0: np.ndarray = field(repr=False)    # (6, 6)
+    A1: np.ndarray = field(repr=False)    # (6, 6)
+    B: np.ndarray = field(repr=False)     # (4, 6, 6): dH/d(delta_k) = sin(theta2) B_k
+    K: np.ndarray = field(repr=False)     # (4,)  k11 ... k44
+    K_e: np.ndarray = field(repr=False)   # (6,)  diagonal of blockdiag(0, K)
+    D: np.ndarray = field(repr=False)     # (6,)  diagonal of D
+    gc: np.ndarray = field(repr=False)    # (8,)  g11, g14, g31, g41, g32, g42, g51, g61
+
+    # ---- the readable numpy reference -------------------------------------------------------
+    def H(self, q: np.ndarray) -> np.ndarray:
+        """Mass matrix H(q), appendix 6."""
+        return self.A0 + math.cos(q[1]) * self.A1 + math.sin(q[1]) * np.tensordot(q[2:], self.B, 1)
+
+    def dH(self, q: np.ndarray) -> np.ndarray:
+        """T[k] = dH/dq_k, shape (6, 6, 6); H does not depend on theta1."""
+        T = np.zeros((N, N, N))
+        T[1] = -math.sin(q[1]) * self.A1 + math.cos(q[1]) * np.tensordot(q[2:], self.B, 1)
+        T[2:] = math.sin(q[1]) * self.B
+        return T
+
+    def C(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """C(q, q') from the Christoffel symbols of the first kind of H (SPEC section 2):
+        C_ij = sum_k 1/2 (dH_ij/dq_k + dH_ik/dq_j - dH_jk/dq_i) q'_k."""
+        T = self.dH(q)  # T[k, i, j] = dH_ij / dq_k
+        gamma = 0.5 * (T.transpose(1, 2, 0) + T.transpose(1, 0, 2) - T)  # [i, j, k]
+        return gamma @ qd
+
+    def g(self, q: np.ndarray) -> np.ndarray:
+        """Gravity vector g(q) of appendix 6 (the gradient of U_g)."""
+        g11, g14, g31, g41, g32, g42, g51, g61 = self.gc
+        th1, th2, d11, d12, d21, d22 = q
+        s1, c1 = math.sin(th1), math.cos(th1)
+        s12, c12 = math.sin(th1 + th2), math.cos(th1 + th2)
+        a = g31 * d11 + g41 * d12
+        b = g32 * d11 + g42 * d12 + g51 * d21 + g61 * d22
+        return np.array([g11 * c1 + g14 * c12 - a * s1 - b * s12,
+                         g14 * c12 - b * s12,
+                         g31 * c1 + g32 * c12, g41 * c1 + g42 * c12, g51 * c12, g61 * c12])
+
+    def U_g(self, q: np.ndarray) -> float:
+        """Gravitational potential, U_g = g11 s1 + g14 s12 + (g31 d11 + g41 d12) c1 + (...) c12."""
+        g11, g14, g31, g41, g32, g42, g51, g61 = self.gc
+        th1, th2, d11, d12, d21, d22 = q
+        return (g11 * math.sin(th1) + g14 * math.sin(th1 + th2)
+                + (g31 * d11 + g41 * d12) * math.cos(th1)
+                + (g32 * d11 + g42 * d12 + g51 * d21 + g61 * d22) * math.cos(th1 + th2))
+
+    def energy(self, q: np.ndarray, qd: np.ndarray) -> float:
+        """Total energy E = 1/2 q'^T H q' + 1/2 delta^T K delta + U_g."""
+        return float(0.5 * qd @ self.H(q) @ qd + 0.5 * q[2:] @ (self.K * q[2:]) + self.U_g(q))
+
+    def forward_dynamics(self, q, qd, u) -> np.ndarray:
+        """q'' from Gl. (2.11); raises if H is not positive definite."""
+        Hq = self.H(q)
+        rhs = u - self.C(q, qd) @ qd - self.K_e * q - self.D * qd - self.g(q)
+        return np.linalg.solve(np.linalg.cholesky(Hq).T, np.linalg.solve(np.linalg.cholesky(Hq), rhs))
+
+    def with_damping(self, structural_factor: float) -> "RobotModel":
+        """The same arm with another structural damping factor (d_jj = factor * sqrt(k_jj))."""
+        return _build(self.name, self.source, self.gravity, self.link1, self.link2, self.Mp,
+                      self.Jp, structural_factor, self.delta_bound)
+
+
+def _build(name, source, gravity, L1: LinkParams, L2: LinkParams, Mp, Jp, factor, delta_bound):
+    l1, l2, d2, M1, M2 = L1.l, L2.l, L2.d, L1.M, L2.M
+    (p11, p12), (p21, p22) = L1.phi_e, L2.phi_e
+    (dp11, dp12), (dp21, dp22) = L1.dphi_e, L2.dphi_e
+    (v11, v12), (v21, v22) = L1.v, L2.v
+    (w11, w12), (w21, w22) = L1.w, L2.w
+    Jh1, Jo1, Jh2, Jo2, Mh2 = L1.Jh, L1.Jo, L2.Jh, L2.Jo, L2.Mh
+    md = M2 * d2 + Mp * l2        # recurring (M2 d2 + Mp l2)
+    J2 = Jh2 + Jo2 + Jp + Mp * l2 ** 2
+    c = dict(
+        t11=p11 - l1 * dp11, t12=p12 - l1 * dp12, t21=v21 + Mp * p21, t22=v22 + Mp * p22,
+        t31=dp11, t32=dp12,
+        m111=Jh1 + Jo1 + Jh2 + Mh2 * l1 ** 2 + Jo2 + M2 * l1 ** 2 + Jp + Mp * (l1 ** 2 + l2 ** 2),
+        m112=2 * md * l1, m113=2 * md, m114=-2 * l1,
+        m121=J2, m122=md * l1, m123=md, m124=-l1,
+        m131=w11 + J2 * dp11 + (Mh2 + M2 + Mp) * l1 * p11, m132=md * (p11 + l1 * dp11),
+        m133=-(p11 + l1 * dp11), m134=-md * (p11 * dp12 - p12 * dp11),
+        m141=w12 + J2 * dp12 + (Mh2 + M2 + Mp) * l1 * p12, m142=md * (p12 + l1 * dp12),
+        m143=-(p12 + l1 * dp12), m144=-md * (p12 * dp11 - p11 * dp12),
+        m151=w21 + Jp * dp21 + Mp * l2 * p21, m152=(v21 + Mp * p21) * l1, m153=v21 + Mp * p21,
+        m161=w22 + Jp * dp22 + Mp * l2 * p22, m162=(v22 + Mp * p22) * l1, m163=v22 + Mp * p22,
+        m221=J2,
+        m231=J2 * dp11, m232=md * p11, m233=-p11, m234=-md * p11,
+        m241=J2 * dp12, m242=md * p12, m243=-p12, m244=-md * p12,
+        m251=w21 + Jp * dp21 + Mp * l2 * p21, m261=w22 + Jp * dp22 + Mp * l2 * p22,
+        m331=M1, m332=2 * md * p11 * dp11, m333=-2 * p11 * dp11,
+        m341=0.0, m342=md * (p11 * dp12 + p12 * dp11), m343=-(p11 * dp12 + p12 * dp11),
+        m351=(w21 + Jp * dp21 + Mp * l2 * p21) * dp11, m352=(v21 + Mp * p21) * p11,
+        m353=-(v21 + Mp * p21) * p11,
+        m361=(w22 + Jp * dp22 + Mp * l2 * p22) * dp11, m362=(v22 + Mp * p22) * p11,
+        m363=-(v22 + Mp * p22) * p11,
+        m441=M1, m442=2 * md * p12 * dp12, m443=-2 * p12 * dp12,
+        m451=(w21 + Jp * dp21 + Mp * l2 * p21) * dp12, m452=(v21 + Mp * p21) * p12,
+        m453=-(v21 + Mp * p21) * p12,
+        m461=(w22 + Jp * dp22 + Mp * l2 * p22) * dp12, m462=(v22 + Mp * p22) * p12,
+        m463=-(v22 + Mp * p22) * p12,
+        m551=M2, m561=0.0, m661=M2,
+    )
+    g = gravity
+    mtot = M2 + Mh2 + Mp
+    c.update(g11=g * (M1 * L1.d + mtot * l1), g14=g * md,
+             g31=g * (mtot * p11 + v11), g41=g * (mtot * p12 + v12),
+             g32=g * md * dp11, g42=g * md * dp12,
+             g51=g * (Mp * p21 + v21), g61=g * (Mp * p22 + v22))
+    # Printed entries H_ij = m_ij1 + m_ij2 c2 + (sum of coef * linear delta term) s2, where the
+    # linear terms t1, t2, t3, delta11, delta12 are expanded onto the four deltas.
+    lin = {"t1": {0: c["t11"], 1: c["t12"]}, "t2": {2: c["t21"], 3: c["t22"]},
+           "t3": {0: c["t31"], 1: c["t32"]}, "d11": {0: 1.0}, "d12": {1: 1.0}}
+    entries = {
+        (0, 0): ("m111", "m112", [("m113", "t1"), ("m114", "t2")]),
+        (0, 1): ("m121", "m122", [("m123", "t1"), ("m124", "t2")]),
+        (0, 2): ("m131", "m132", [("m133", "t2"), ("m134", "d12")]),
+        (0, 3): ("m141", "m142", [("m143", "t2"), ("m144", "d11")]),
+        (0, 4): ("m151", "m152", [("m153", "t1")]),
+        (0, 5): ("m161", "m162", [("m163", "t1")]),
+        (1, 1): ("m221", None, []),
+        (1, 2): ("m231", "m232", [("m233", "t2"), ("m234", "t3")]),
+        (1, 3): ("m241", "m242", [("m243", "t2"), ("m244", "t3")]),
+        (1, 4): ("m251", None, []), (1, 5): ("m261", None, []),
+        (2, 2): ("m331", "m332", [("m333", "t2")]),
+        (2, 3): ("m341", "m342", [("m343", "t2")]),
+        (2, 4): ("m351", "m352", [("m353", "t3")]),
+        (2, 5): ("m361", "m362", [("m363", "t3")]),
+        (3, 3): ("m441", "m442", [("m443", "t2")]),
+        (3, 4): ("m451", "m452", [("m453", "t3")]),
+        (3, 5): ("m461", "m462", [("m463", "t3")]),
+        (4, 4): ("m551", None, []), (4, 5): ("m561", None, []), (5, 5): ("m661", None, []),
+    }
+    A0, A1, B = np.zeros((N, N)), np.zeros((N, N)), np.zeros((N_ELASTIC, N, N))
+    for (i, j), (k0, k1, terms) in entries.items():
+        for a, b in {(i, j), (j, i)}:
+            A0[a, b] = c[k0]
+            A1[a, b] = c[k1] if k1 else 0.0
+            for coef_name, var in terms:
+                for k, weight in lin[var].items():
+                    B[k, a, b] += c[coef_name] * weight
+    omega = 2 * math.pi * np.array(L1.f_mode + L2.f_mode)
+    K = omega ** 2 * np.array([M1, M1, M2, M2])
+    K_e = np.concatenate([np.zeros(N_RIGID), K])
+    D = np.concatenate([np.zeros(N_RIGID), factor * np.sqrt(K)])
+    gc = np.array([c[k] for k in ("g11", "g14", "g31", "g41", "g32", "g42", "g51", "g61")])
+    for arr in (A0, A1, B, K, K_e, D, gc):
+        arr.setflags(write=False)
+    return RobotModel(name, source, gravity, L1, L2, Mp, Jp, factor, delta_bound,
+                      c, A0, A1, B, K, K_e, D, gc)
+
+
+def load_robot(path=DEFAULT_ROBOT, structural_factor: float | None = None) -> RobotModel:
+    """Load and validate a robot description; ``structural_factor`` overrides the file's D."""
+    path = find_config(path)
+    src = f"{path.name}: "
+    root = Section(load_yaml(path), "", src).section("robot")
+    links = root.section("links")
+    L1, L2 = _read_link(links.section("link1")), _read_link(links.section("link2"))
+    pay = root.section("payload")
+    damping = root.section("damping")
+    factor = damping.number("structural_factor", nonnegative=True)
+    joint = damping.vector("joint", 2, nonnegative=True)
+    if any(joint):
+        raise ParameterError(f"{src}robot.damping.joint: joint friction {joint!r} is not part of "
+                             "the report's model (d11 = d22 = 0)")
+    if structural_factor is not None:
+        if not (math.isfinite(structural_factor) and structural_factor >= 0):
+            raise ParameterError(f"structural_factor: must be finite and >= 0, got {structural_factor!r}")
+        factor = float(structural_factor)
+    model = _build(root.string("name", "robot"), str(path),
+                   root.number("gravity", positive=True), L1, L2,
+                   pay.number("Mp", positive=True), pay.number("Jp", positive=True), factor,
+                   root.number("delta_bound", positive=True))
+    if np.linalg.eigvalsh(model.H(np.array([-math.pi / 2, 0, 0, 0, 0, 0]))).min() <= 0:
+        raise ParameterError(f"{src}robot: H is not positive definite at the rest position")
+    return model
