@@ -13,7 +13,8 @@ and whose rigid rows are the torque (3.23). Two discretizations of the sample pe
 
 ``direct``   the report's continuous law evaluated once per sample (w as is). With the report's
              gains it is stable only for h below ~0.14 ms (SPEC section 7).
-``sampled``  w replaced by H (H + h G)^-1 w, G = C + D + K_p: the feedback is treated implicitly
+``sampled``  w replaced by H (H + h G)^-1 w, G = C + D + K_p (for law 3.2, w includes the
+             elastic rows' D_Delta delta_d' + f): the feedback is treated implicitly
              over the sample (backward Euler of H s' = -G s), so the stiff closed-loop mode
              (~ -1.48e4 1/s) is damped instead of amplified at 1 kHz; it tends to ``direct`` as
              h -> 0.
@@ -26,7 +27,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from flexarm_msgs_cfg.jit import njit
 
 from flexarm_msgs_cfg.kernels import (N, NE, cholesky_solve, coriolis_matrix, coriolis_times,
                                       gravity, mass_matrix)
@@ -44,7 +45,7 @@ N_INTERNALS = 20
 STATUS_OK, STATUS_NOT_PD = 0, 1
 
 
-@njit(cache=True)
+@njit
 def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampled, h,
                  t, q, qd, traj, delta_d, ddelta_d, tau, internals, w):
     """One controller sample: torque (3.23) and delta_d'' from (3.24) or (3.57).
@@ -68,6 +69,9 @@ def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampl
         qrd[i] = qdes_d - Lam[i] * qt[i]
         s[i] = qtd[i] + Lam[i] * qt[i]
     mass_matrix(A0, A1, B, q, Hm, T1)
+    # the model is valid only where H is positive definite (SPEC 7): a limit, not a command
+    if not cholesky_solve(Hm, qt, tmp, L, N):
+        return STATUS_NOT_PD
     s2 = math.sin(q[1])
     gravity(gc, q, grav)
     # n = C q' + K_e q + D q' + g ; w = -(C + D + K_p) s - K_e q~
@@ -76,6 +80,15 @@ def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampl
     for i in range(N):
         nvec[i] += K_e[i] * q[i] + D[i] * qd[i] + grav[i]
         wv[i] = -wv[i] - (D[i] + K_p[i]) * s[i] - K_e[i] * qt[i]
+    # law 3.2 adds D_Delta delta_d' + f to the elastic rows (3.57); it is part of the feedback,
+    # so `sampled` filters it with w (else it excites the stiff mode by O(h) each sample)
+    f = np.zeros(NE)
+    if law == 1:
+        for k in range(NE):
+            # (3.56): f = -delta_d' d (delta_d' s_delta) / (|delta_d' s_delta| + eps e^(-beta t))
+            p = ddelta_d[k] * s[2 + k]
+            f[k] = -ddelta_d[k] * D_Delta[k] * p / (abs(p) + eps[k] * math.exp(-beta[k] * t))
+            wv[2 + k] += D_Delta[k] * ddelta_d[k] + f[k]
     if sampled:
         # W = H (H + h G)^-1 w with G = C + D + K_p
         coriolis_matrix(B, s2, T1, qd, Cm, tmp)
@@ -97,18 +110,11 @@ def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampl
     # theta_r'' = theta_d'' - Lambda_theta theta~'
     for i in range(2):
         qrdd[i] = traj[4 + i] - Lam[i] * qtd[i]
-    # elastic rows: H_dd delta_r'' = -[n_d + H_dt theta_r'' + W_d (+ D_Delta delta_d' + f)]
+    # elastic rows: H_dd delta_r'' = -[n_d + H_dt theta_r'' + W_d]
     rhs = np.empty(NE)
-    f = np.zeros(NE)
     for k in range(NE):
         i = 2 + k
-        acc = nvec[i] + Wv[i] + Hm[i, 0] * qrdd[0] + Hm[i, 1] * qrdd[1]
-        if law == 1:
-            # (3.56): f = -delta_d' d (delta_d' s_delta) / (|delta_d' s_delta| + eps e^(-beta t))
-            p = ddelta_d[k] * s[i]
-            f[k] = -ddelta_d[k] * D_Delta[k] * p / (abs(p) + eps[k] * math.exp(-beta[k] * t))
-            acc += D_Delta[k] * ddelta_d[k] + f[k]
-        rhs[k] = acc
+        rhs[k] = nvec[i] + Wv[i] + Hm[i, 0] * qrdd[0] + Hm[i, 1] * qrdd[1]
     for a in range(NE):
         for b in range(NE):
             Ht[a, b] = Hm[2 + a, 2 + b]
@@ -136,7 +142,7 @@ def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampl
     return STATUS_OK
 
 
-@njit(cache=True)
+@njit
 def _solve_general(A, b, x, work):
     """Solve A x = b (6x6) by Gaussian elimination with partial pivoting; False if singular."""
     for i in range(N):

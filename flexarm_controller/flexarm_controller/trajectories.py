@@ -12,14 +12,14 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from numba import njit
+from flexarm_msgs_cfg.jit import njit
 
 from flexarm_msgs_cfg.params import ParameterError, Section
 
 KIND_CONSTANT, KIND_SINE, KIND_TABLE = 0, 1, 2
 
 
-@njit(cache=True)
+@njit
 def traj_eval(kind, P, tt, tab, t, out):
     """out = [theta_d (2), theta_d' (2), theta_d'' (2)] at time t."""
     if kind == KIND_CONSTANT:

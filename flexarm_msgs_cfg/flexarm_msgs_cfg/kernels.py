@@ -17,13 +17,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from flexarm_msgs_cfg.jit import njit
 
 N = 6
 NE = 4
 
 
-@njit(cache=True)
+@njit
 def mass_matrix(A0, A1, B, q, H, T1):
     """H(q) into ``H`` and dH/dtheta2 into ``T1`` (appendix 6)."""
     s2, c2 = math.sin(q[1]), math.cos(q[1])
@@ -36,7 +36,7 @@ def mass_matrix(A0, A1, B, q, H, T1):
             T1[i, j] = -s2 * A1[i, j] + c2 * bq
 
 
-@njit(cache=True)
+@njit
 def h_dot(B, s2, T1, w, out):
     """Hdot(w) = sum_k w_k dH/dq_k into ``out``."""
     for i in range(N):
@@ -47,7 +47,7 @@ def h_dot(B, s2, T1, w, out):
             out[i, j] = acc
 
 
-@njit(cache=True)
+@njit
 def quad_T(B, s2, T1, v, w, out):
     """out_i = v^T (dH/dq_i) w."""
     out[0] = 0.0
@@ -64,7 +64,7 @@ def quad_T(B, s2, T1, v, w, out):
         out[2 + k] = s2 * a
 
 
-@njit(cache=True)
+@njit
 def coriolis_times(B, s2, T1, qd, v, out, work_m, work_v):
     """C(q, q') v into ``out`` (Christoffel symbols of the first kind)."""
     h_dot(B, s2, T1, qd, work_m)
@@ -82,7 +82,7 @@ def coriolis_times(B, s2, T1, qd, v, out, work_m, work_v):
         out[i] += 0.5 * (acc - work_v[i])
 
 
-@njit(cache=True)
+@njit
 def coriolis_matrix(B, s2, T1, qd, C, work_v):
     """The full matrix C(q, q'): C = 1/2 (Hdot(q') + M - M^T) with M[:, j] = T[j] q'."""
     h_dot(B, s2, T1, qd, C)
@@ -104,7 +104,7 @@ def coriolis_matrix(B, s2, T1, qd, C, work_v):
             C[j, i] -= 0.5 * work_v[i]
 
 
-@njit(cache=True)
+@njit
 def gravity(gc, q, out):
     """g(q) of appendix 6 (the gradient of U_g)."""
     g11, g14, g31, g41, g32, g42, g51, g61 = gc[0], gc[1], gc[2], gc[3], gc[4], gc[5], gc[6], gc[7]
@@ -120,7 +120,7 @@ def gravity(gc, q, out):
     out[5] = g61 * c12
 
 
-@njit(cache=True)
+@njit
 def cholesky_solve(A, b, x, L, n):
     """Solve A x = b for symmetric positive definite A (n x n, upper-left block used).
 
@@ -150,7 +150,7 @@ def cholesky_solve(A, b, x, L, n):
     return True
 
 
-@njit(cache=True)
+@njit
 def energy(A0, A1, B, gc, K_e, q, qd):
     """Total energy 1/2 q'^T H q' + 1/2 q^T K_e q + U_g."""
     H = np.empty((N, N))
@@ -166,3 +166,53 @@ def energy(A0, A1, B, gc, K_e, q, qd):
     e += (gc[0] * s1 + gc[1] * s12 + (gc[2] * q[2] + gc[3] * q[3]) * c1
           + (gc[4] * q[2] + gc[5] * q[3] + gc[6] * q[4] + gc[7] * q[5]) * c12)
     return e
+
+
+# ---- packed form for the plant's hot path ---------------------------------------------------
+# H is symmetric and B_k is sparse: the 21 upper-triangular entries e = (i, j) are evaluated once
+# each, as H_e = a0_e + c2 a1_e + s2 sum_k delta_k Bp[e, k].
+
+def pack(A0, A1, B):
+    """(ei, ej, a0, a1, Bp): the upper triangle of H's constant parts, Bp of shape (21, 4)."""
+    ei, ej = np.triu_indices(N)
+    Bp = np.ascontiguousarray(B[:, ei, ej].T)
+    return (ei.astype(np.int64), ej.astype(np.int64), np.ascontiguousarray(A0[ei, ej]),
+            np.ascontiguousarray(A1[ei, ej]), Bp)
+
+
+@njit
+def accel_packed(ei, ej, a0, a1, Bp, gc, K_e, D, y, tau, qdd, H, L, wv):
+    """q'' of Gl. (2.11) at y = [q, q'] under u = [tau, 0]: the packed twin of the reference.
+
+    H, L are (6, 6) and wv (4, 6) work buffers. Returns False if H is not positive definite."""
+    s2, c2 = math.sin(y[1]), math.cos(y[1])
+    hq, rhs, grav, quad = wv[0], wv[1], wv[2], wv[3]
+    for i in range(N):
+        hq[i] = 0.0
+        quad[i] = 0.0
+    for e in range(ei.shape[0]):
+        i, j = ei[e], ej[e]
+        bq = 0.0
+        bqd = 0.0
+        for k in range(NE):
+            bq += y[2 + k] * Bp[e, k]
+            bqd += y[N + 2 + k] * Bp[e, k]
+        he = a0[e] + c2 * a1[e] + s2 * bq
+        t1 = -s2 * a1[e] + c2 * bq            # dH_e / dtheta2
+        hd = y[N + 1] * t1 + s2 * bqd          # Hdot_e along q'
+        H[i, j] = he
+        H[j, i] = he
+        pp = y[N + i] * y[N + j]
+        hq[i] += hd * y[N + j]
+        if i != j:
+            hq[j] += hd * y[N + i]
+            pp *= 2.0
+        quad[1] += t1 * pp                     # q'^T (dH/dtheta2) q'
+        for k in range(NE):
+            quad[2 + k] += Bp[e, k] * pp       # q'^T B_k q'  (times s2 below)
+    gravity(gc, y, grav)
+    for i in range(N):
+        qi = 0.5 * quad[i] if i < 2 else 0.5 * s2 * quad[i]
+        u = tau[i] if i < 2 else 0.0
+        rhs[i] = u - (hq[i] - qi) - K_e[i] * y[i] - D[i] * y[N + i] - grav[i]
+    return cholesky_solve(H, rhs, qdd, L, N)

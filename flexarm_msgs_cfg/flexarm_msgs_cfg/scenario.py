@@ -163,3 +163,27 @@ def load_scenario(name_or_path) -> Scenario:
                     description=root.string("description", ""))
     scen.plant_model()  # validate the robot file now
     return scen
+
+
+def scenario_to_dict(scen: Scenario) -> dict:
+    """A complete scenario file for ``scen`` (gains inline), readable by `load_scenario`."""
+    c = scen.controller
+    ctrl = {"law": c.law, "discretization": c.discretization, "rate": c.rate_hz,
+            "K_p": list(c.K_p), "Lambda": list(c.Lambda), "eps": list(c.eps),
+            "beta": list(c.beta)}
+    if c.D_Delta is not None:
+        ctrl["D_Delta"] = list(c.D_Delta)
+    else:
+        ctrl["D_Delta_factor"] = c.D_Delta_factor
+    if c.model_damping_factor is not None:
+        ctrl["model_damping_factor"] = c.model_damping_factor
+    plant = {"max_substep": scen.max_substep}
+    if scen.plant_damping_factor is not None:
+        plant["structural_damping_factor"] = scen.plant_damping_factor
+    x0 = [float(v) for v in scen.x0]
+    return {"scenario": {
+        "name": scen.name, "description": scen.description, "duration": scen.duration,
+        "robot": scen.robot_file, "gains": str(find_config(DEFAULT_GAINS)),
+        "plant": plant, "controller": ctrl, "trajectory": scen.trajectory,
+        "initial_state": {"theta": {"value": x0[0:2], "unit": "rad"}, "delta": x0[2:6],
+                          "dtheta": x0[6:8], "ddelta": x0[8:12]}}}

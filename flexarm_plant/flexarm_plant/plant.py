@@ -12,9 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from flexarm_msgs_cfg.jit import njit
 
-from flexarm_msgs_cfg.kernels import N, cholesky_solve, gravity, h_dot, mass_matrix, quad_T
+from flexarm_msgs_cfg.kernels import N, accel_packed, pack
 from flexarm_msgs_cfg.robot import RobotModel
 
 DEFAULT_MAX_SUBSTEP = 1e-4
@@ -26,66 +26,35 @@ class PlantError(RuntimeError):
     """The plant cannot continue: H lost positive definiteness or a number is not finite."""
 
 
-@njit(cache=True)
-def accel(A0, A1, B, gc, K_e, D, q, qd, tau, qdd, w, wv):
-    """q'' = H^-1 (u - C q' - K_e q - D q' - g) into ``qdd``; False if H is not PD.
-
-    ``w`` (4, 6, 6) and ``wv`` (3, 6) are work buffers (no allocation per evaluation)."""
-    H, T1, Hd, L = w[0], w[1], w[2], w[3]
-    rhs, quad, grav = wv[0], wv[1], wv[2]
-    mass_matrix(A0, A1, B, q, H, T1)
-    s2 = math.sin(q[1])
-    h_dot(B, s2, T1, qd, Hd)
-    quad_T(B, s2, T1, qd, qd, quad)
-    gravity(gc, q, grav)
-    for i in range(N):
-        cq = 0.0
-        for j in range(N):
-            cq += Hd[i, j] * qd[j]
-        cq -= 0.5 * quad[i]  # C q' = Hdot q' - 1/2 [q'^T T_i q']
-        u = tau[i] if i < 2 else 0.0
-        rhs[i] = u - cq - K_e[i] * q[i] - D[i] * qd[i] - grav[i]
-    return cholesky_solve(H, rhs, qdd, L, N)
-
-
-@njit(cache=True)
-def rk4_hold(A0, A1, B, gc, K_e, D, x, tau, dt, nsub, out):
+@njit
+def rk4_hold(ei, ej, a0, a1, Bp, gc, K_e, D, x, tau, dt, nsub, out):
     """Advance x = [q, q'] by ``dt`` under constant ``tau`` with ``nsub`` RK4 steps into ``out``.
 
     Returns a STATUS_* code; on failure ``out`` holds the last good state."""
-    w = np.empty((4, N, N))
-    wv = np.empty((3, N))
-    h = dt / nsub
-    y = x.copy()
-    k1 = np.empty(2 * N)
-    k2 = np.empty(2 * N)
-    k3 = np.empty(2 * N)
-    k4 = np.empty(2 * N)
+    H = np.empty((N, N))
+    L = np.empty((N, N))
+    wv = np.empty((4, N))
+    k = np.empty((4, 2 * N))   # the four stages
     yt = np.empty(2 * N)
+    h = dt / nsub
     for i in range(2 * N):
         out[i] = x[i]
     for _ in range(nsub):
-        ks = (k1, k2, k3, k4)
         for stage in range(4):
-            if stage == 0:
-                for i in range(2 * N):
-                    yt[i] = y[i]
-            else:
-                c = 0.5 * h if stage < 3 else h
-                prev = ks[stage - 1]
-                for i in range(2 * N):
-                    yt[i] = y[i] + c * prev[i]
-            k = ks[stage]
+            c = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
+            for i in range(2 * N):
+                yt[i] = out[i] + c * k[stage - 1, i] if stage > 0 else out[i]
             for i in range(N):
-                k[i] = yt[N + i]
-            if not accel(A0, A1, B, gc, K_e, D, yt[:N], yt[N:], tau, k[N:], w, wv):
+                k[stage, i] = yt[N + i]
+            if not accel_packed(ei, ej, a0, a1, Bp, gc, K_e, D, yt, tau, k[stage, N:], H, L, wv):
                 return STATUS_NOT_PD
         for i in range(2 * N):
-            y[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-            if not math.isfinite(y[i]):
+            v = out[i] + h / 6.0 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+            if not math.isfinite(v):
                 return STATUS_NONFINITE
+            yt[i] = v
         for i in range(2 * N):
-            out[i] = y[i]
+            out[i] = yt[i]
     return STATUS_OK
 
 
@@ -103,9 +72,9 @@ class Plant:
         self.model = model
         self.max_substep = float(max_substep)
         m = model
-        self._args = (np.ascontiguousarray(m.A0), np.ascontiguousarray(m.A1),
-                      np.ascontiguousarray(m.B), np.ascontiguousarray(m.gc),
-                      np.ascontiguousarray(m.K_e), np.ascontiguousarray(m.D))
+        self._args = pack(m.A0, m.A1, m.B) + (np.ascontiguousarray(m.gc),
+                                              np.ascontiguousarray(m.K_e),
+                                              np.ascontiguousarray(m.D))
 
     @property
     def kernel_args(self):

@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from flexarm_msgs_cfg.jit import njit
 
 from flexarm_controller.controller import Controller
 from flexarm_controller.law import STATUS_OK as CTRL_OK, control_step
@@ -63,7 +63,7 @@ def build(scenario: Scenario):
     return plant, ctrl
 
 
-@njit(cache=True)
+@njit
 def _row(log, r, t, x, traj, delta_d, ddelta_d, tau):
     log[r, 0] = t
     for i in range(2 * N):
@@ -110,8 +110,8 @@ def simulate(scenario: Scenario, log_every: int = 1, progress: bool = False) -> 
     return RunResult(scenario, log[rows], wall, nsteps, error)
 
 
-@njit(cache=True)
-def _loop(pa0, pa1, pa2, pa3, pa4, pa5, nsub,
+@njit
+def _loop(pa0, pa1, pa2, pa3, pa4, pa5, pa6, pa7, nsub,
           ca0, ca1, ca2, ca3, ca4, ca5, K_p, Lam, D_Delta, eps, beta, law, sampled, h,
           kind, P, tt, tab, x, k0, nsteps, dt_ns, log_every, log, delta_d, ddelta_d):
     """The compiled offline loop over samples k0 ... k0 + nsteps - 1 (``x``, delta_d, delta_d'
@@ -139,7 +139,7 @@ def _loop(pa0, pa1, pa2, pa3, pa4, pa5, nsub,
         if k % log_every == 0:
             _row(log, r, t, x, traj, d_log, dd_log, tau)
             r += 1
-        st = rk4_hold(pa0, pa1, pa2, pa3, pa4, pa5, x, tau, dt, nsub, xn)
+        st = rk4_hold(pa0, pa1, pa2, pa3, pa4, pa5, pa6, pa7, x, tau, dt, nsub, xn)
         if st != PLANT_OK:
             return 1, j
         for i in range(2 * N):

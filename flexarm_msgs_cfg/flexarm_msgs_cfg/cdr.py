@@ -1,0 +1,345 @@
+"""Fixed-layout CDR codec for the messages of the topic contract (no rclpy needed).
+
+The nodes publish and subscribe *serialized* messages (rclpy ``Publisher.publish(bytes)`` and
+``create_subscription(..., raw=True)``), so per-message work stays off the Python object layer.
+A JointState whose names are fixed has a fixed byte layout (XCDR1 "plain CDR", little endian,
+as Fast DDS writes it for ROS 2 Jazzy):
+
+    offset  0  encapsulation  00 01 00 00           (CDR_LE; 00 00 = CDR_BE)
+    data    0  header.stamp.sec      int32          (data offsets count from byte 4)
+            4  header.stamp.nanosec  uint32
+            8  header.frame_id       uint32 length (incl. NUL), bytes, NUL
+               name                  uint32 count, then per name: align 4, uint32 length, bytes, NUL
+               position              align 4, uint32 count, [align 8, float64 * count]
+               velocity, effort      the same
+
+so `JointStateCodec` precomputes a template once and per message writes only the stamp and the
+doubles into it (`encode`), and parses with fixed offsets after checking every structural byte
+(`decode`: length, encapsulation, frame_id, names, counts; alignment padding is not compared,
+Fast DDS leaves it uninitialised). A message that does not have the expected layout goes through
+the general parser `decode_joint_state`, which accepts any valid JointState (either byte order,
+any frame_id, names in any order or with extra joints) and raises `CdrError` with the reason if
+the message is malformed or lacks the expected names/values. Nothing here ever crashes on bad
+input: every failure is a `CdrError`.
+
+Also: `encode_clock` (rosgraph_msgs/Clock) and `Float64ArrayCodec` (std_msgs/Float64MultiArray
+with an empty layout, the ros2_control JointGroupEffortController input).
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+ENCAP_CDR_BE = b"\x00\x00"
+ENCAP_CDR_LE = b"\x00\x01"
+_HDR = 4                 # encapsulation header length; CDR alignment is relative to its end
+_NS = 1_000_000_000
+_INT32_MIN, _INT32_MAX = -2 ** 31, 2 ** 31 - 1
+_MAX_SEQ = 1 << 20       # sanity bound on a sequence length in a received message
+
+JOINT_STATE_FIELDS = ("position", "velocity", "effort")
+
+
+class CdrError(ValueError):
+    """A serialized message cannot be used; the message says why."""
+
+
+def split_stamp(stamp_ns: int) -> tuple[int, int]:
+    """(sec, nanosec) of a stamp in integer nanoseconds (nanosec in [0, 1e9), like rclpy Time)."""
+    sec, nsec = divmod(int(stamp_ns), _NS)
+    if not _INT32_MIN <= sec <= _INT32_MAX:
+        raise CdrError(f"stamp {stamp_ns} ns does not fit builtin_interfaces/Time (int32 sec)")
+    return sec, nsec
+
+
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    """Integer nanoseconds of a builtin_interfaces/Time (the nodes' time: t = ns * 1e-9)."""
+    return sec * _NS + nanosec
+
+
+# ------------------------------------------------------------------------------- writing
+class _Writer:
+    """Little-endian CDR writer (padding written as zeros); records offsets of double arrays."""
+
+    def __init__(self):
+        self.buf = bytearray(ENCAP_CDR_LE + b"\x00\x00")
+
+    def align(self, n: int) -> None:
+        pad = (-(len(self.buf) - _HDR)) % n
+        self.buf += b"\x00" * pad
+
+    def u32(self, v: int) -> None:
+        self.align(4)
+        self.buf += struct.pack("<I", v)
+
+    def i32(self, v: int) -> None:
+        self.align(4)
+        self.buf += struct.pack("<i", v)
+
+    def string(self, s: str) -> None:
+        b = s.encode("utf-8")
+        self.u32(len(b) + 1)
+        self.buf += b + b"\x00"
+
+    def doubles(self, values) -> int:
+        """A sequence<float64>; returns the byte offset of the first double (or -1 if empty)."""
+        values = list(values)
+        self.u32(len(values))
+        if not values:
+            return -1
+        self.align(8)
+        off = len(self.buf)
+        self.buf += struct.pack(f"<{len(values)}d", *values)
+        return off
+
+
+def encode_joint_state(stamp_ns: int, names: Sequence[str], position=(), velocity=(), effort=(),
+                       frame_id: str = "") -> bytes:
+    """Serialize a sensor_msgs/JointState (general, slow path: tests and tools)."""
+    sec, nsec = split_stamp(stamp_ns)
+    w = _Writer()
+    w.i32(sec)
+    w.u32(nsec)
+    w.string(frame_id)
+    w.u32(len(names))
+    for n in names:
+        w.string(n)
+    for arr in (position, velocity, effort):
+        w.doubles(np.asarray(arr, float).ravel().tolist())
+    return bytes(w.buf)
+
+
+# ------------------------------------------------------------------------------- reading
+@dataclass(frozen=True)
+class JointStateRecord:
+    """A decoded sensor_msgs/JointState."""
+
+    stamp_ns: int
+    frame_id: str
+    names: tuple
+    position: np.ndarray
+    velocity: np.ndarray
+    effort: np.ndarray
+
+
+class _Reader:
+    def __init__(self, buf):
+        self.buf = memoryview(buf).cast("B") if not isinstance(buf, (bytes, bytearray)) else buf
+        if len(self.buf) < _HDR:
+            raise CdrError(f"truncated message: {len(self.buf)} bytes, no CDR header")
+        enc = bytes(self.buf[0:2])
+        if enc == ENCAP_CDR_LE:
+            self.e = "<"
+        elif enc == ENCAP_CDR_BE:
+            self.e = ">"
+        else:
+            raise CdrError(f"unsupported CDR encapsulation {enc.hex()} (expected plain CDR "
+                           "00 00 or 00 01)")
+        self.pos = _HDR
+
+    def align(self, n: int) -> None:
+        self.pos += (-(self.pos - _HDR)) % n
+
+    def _need(self, n: int, what: str) -> None:
+        if self.pos + n > len(self.buf):
+            raise CdrError(f"truncated message: {what} needs {n} bytes at offset {self.pos}, "
+                           f"message has {len(self.buf)}")
+
+    def u32(self, what: str) -> int:
+        self.align(4)
+        self._need(4, what)
+        (v,) = struct.unpack_from(self.e + "I", self.buf, self.pos)
+        self.pos += 4
+        return v
+
+    def i32(self, what: str) -> int:
+        self.align(4)
+        self._need(4, what)
+        (v,) = struct.unpack_from(self.e + "i", self.buf, self.pos)
+        self.pos += 4
+        return v
+
+    def string(self, what: str) -> str:
+        n = self.u32(f"length of {what}")
+        if n == 0:
+            return ""          # tolerated (some writers send 0 for an empty string)
+        self._need(n, what)
+        raw = bytes(self.buf[self.pos:self.pos + n])
+        self.pos += n
+        if raw[-1] != 0:
+            raise CdrError(f"{what}: string not NUL-terminated")
+        try:
+            return raw[:-1].decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise CdrError(f"{what}: not UTF-8 ({exc})") from None
+
+    def seq_len(self, what: str) -> int:
+        n = self.u32(f"length of {what}")
+        if n > _MAX_SEQ:
+            raise CdrError(f"{what}: implausible sequence length {n}")
+        return n
+
+    def doubles(self, what: str) -> np.ndarray:
+        n = self.seq_len(what)
+        if n == 0:
+            return np.empty(0)
+        self.align(8)
+        self._need(8 * n, what)
+        a = np.frombuffer(self.buf, dtype=self.e + "f8", count=n, offset=self.pos).astype(float)
+        self.pos += 8 * n
+        return a
+
+
+def decode_joint_state(buf) -> JointStateRecord:
+    """Parse any serialized sensor_msgs/JointState; `CdrError` (with the reason) if malformed."""
+    r = _Reader(buf)
+    sec = r.i32("header.stamp.sec")
+    nsec = r.u32("header.stamp.nanosec")
+    frame_id = r.string("header.frame_id")
+    names = tuple(r.string(f"name[{i}]") for i in range(r.seq_len("name")))
+    arrays = [r.doubles(f) for f in JOINT_STATE_FIELDS]
+    return JointStateRecord(stamp_to_ns(sec, nsec), frame_id, names, *arrays)
+
+
+# ------------------------------------------------------------------------------- fixed codec
+class JointStateCodec:
+    """Encode/decode JointStates with fixed ``names`` and fixed fields.
+
+    ``fields`` lists which of position/velocity/effort carry one value per name; the others are
+    empty. `encode` writes into a precomputed template; `decode` returns
+    ``(stamp_ns, {field: array})`` for the fields, from any JointState holding at least those
+    names with those fields filled (fast fixed-offset path for our own layout, the general
+    parser otherwise), else raises `CdrError` saying what is wrong.
+    """
+
+    def __init__(self, names: Sequence[str], fields: Sequence[str] = JOINT_STATE_FIELDS,
+                 frame_id: str = ""):
+        bad = [f for f in fields if f not in JOINT_STATE_FIELDS]
+        if bad:
+            raise ValueError(f"unknown JointState fields {bad}")
+        self.names = tuple(names)
+        self.fields = tuple(f for f in JOINT_STATE_FIELDS if f in fields)
+        self.frame_id = frame_id
+        n = len(self.names)
+        self.n = n
+        w = _Writer()
+        w.i32(0)
+        w.u32(0)
+        w.string(frame_id)
+        w.u32(n)
+        for name in self.names:
+            w.string(name)
+        self._fixed = []           # (start, end) of structural byte ranges to compare
+        self._fixed.append((_HDR + 8, len(w.buf)))   # frame_id + names
+        self.offsets = {}
+        for f in JOINT_STATE_FIELDS:
+            w.align(4)
+            start = len(w.buf)
+            off = w.doubles([0.0] * n if f in self.fields else [])
+            self._fixed.append((start, start + 4))    # the count
+            if off >= 0:
+                self.offsets[f] = off
+        self.template = bytes(w.buf)
+        self.size = len(self.template)
+        self._buf = bytearray(self.template)
+        self._view = {f: np.frombuffer(self._buf, dtype="<f8", count=n, offset=o)
+                      for f, o in self.offsets.items()}
+        self._fixed_bytes = [(a, b, self.template[a:b]) for a, b in self._fixed]
+
+    # -- encode ---------------------------------------------------------------------------
+    def encode(self, stamp_ns: int, **values) -> bytes:
+        """Serialized message with ``stamp_ns`` and the given fields (missing fields: zeros)."""
+        sec, nsec = split_stamp(stamp_ns)
+        struct.pack_into("<iI", self._buf, _HDR, sec, nsec)
+        for f, view in self._view.items():
+            v = values.get(f)
+            view[:] = 0.0 if v is None else v
+        return bytes(self._buf)
+
+    # -- decode ---------------------------------------------------------------------------
+    def is_own_layout(self, buf) -> bool:
+        """True if ``buf`` has exactly this codec's layout (stamp and values may differ)."""
+        if len(buf) != self.size or buf[0:2] != ENCAP_CDR_LE:
+            return False
+        for a, b, ref in self._fixed_bytes:
+            if buf[a:b] != ref:
+                return False
+        return True
+
+    def decode(self, buf) -> tuple[int, dict]:
+        """(stamp_ns, {field: float64 array of len(names)}) or `CdrError`."""
+        if self.is_own_layout(buf):
+            sec, nsec = struct.unpack_from("<iI", buf, _HDR)
+            return (sec * _NS + nsec,
+                    {f: np.frombuffer(buf, dtype="<f8", count=self.n, offset=o)
+                     for f, o in self.offsets.items()})
+        return self.select(decode_joint_state(buf))
+
+    def select(self, rec: JointStateRecord) -> tuple[int, dict]:
+        """The fields of a decoded record for this codec's names (in this codec's order)."""
+        if rec.names == self.names:
+            idx = None
+        else:
+            pos = {nm: i for i, nm in enumerate(rec.names)}
+            if len(pos) != len(rec.names):
+                raise CdrError(f"duplicate joint names {list(rec.names)}")
+            missing = [nm for nm in self.names if nm not in pos]
+            if missing:
+                raise CdrError(f"names {list(rec.names)} lack {missing} (expected "
+                               f"{list(self.names)})")
+            idx = np.array([pos[nm] for nm in self.names])
+        out = {}
+        for f in self.fields:
+            a = getattr(rec, f)
+            if len(a) != len(rec.names):
+                raise CdrError(f"{f} has {len(a)} values for {len(rec.names)} names "
+                               f"{list(rec.names)}")
+            out[f] = a if idx is None else a[idx]
+        return rec.stamp_ns, out
+
+
+# ------------------------------------------------------------------------------- others
+_CLOCK = struct.Struct("<4siI")
+
+
+def encode_clock(stamp_ns: int) -> bytes:
+    """Serialized rosgraph_msgs/Clock."""
+    sec, nsec = split_stamp(stamp_ns)
+    return _CLOCK.pack(ENCAP_CDR_LE + b"\x00\x00", sec, nsec)
+
+
+def decode_clock(buf) -> int:
+    """Stamp (ns) of a serialized rosgraph_msgs/Clock."""
+    r = _Reader(buf)
+    sec = r.i32("clock.sec")
+    return stamp_to_ns(sec, r.u32("clock.nanosec"))
+
+
+class Float64ArrayCodec:
+    """std_msgs/Float64MultiArray with an empty layout and ``n`` data values."""
+
+    def __init__(self, n: int):
+        w = _Writer()
+        w.u32(0)            # layout.dim: empty sequence
+        w.u32(0)            # layout.data_offset
+        self.offset = w.doubles([0.0] * n)
+        self.n = n
+        self._buf = bytearray(w.buf)
+        self._view = np.frombuffer(self._buf, dtype="<f8", count=n, offset=self.offset)
+
+    def encode(self, values) -> bytes:
+        self._view[:] = values
+        return bytes(self._buf)
+
+
+def decode_float64_multiarray(buf) -> tuple[list, int, np.ndarray]:
+    """(dims [(label, size, stride)], data_offset, data) of a serialized Float64MultiArray."""
+    r = _Reader(buf)
+    dims = []
+    for i in range(r.seq_len("layout.dim")):
+        dims.append((r.string(f"layout.dim[{i}].label"), r.u32("size"), r.u32("stride")))
+    data_offset = r.u32("layout.data_offset")
+    return dims, data_offset, r.doubles("data")

@@ -1,0 +1,44 @@
+"""``njit``: numba's compiler with an on-disk cache that is safe across modules.
+
+numba invalidates a cached function only when its own file changes, not when a function it calls
+(and inlines) in another file does, so a stale cache would silently run old physics. Every
+compiled module of flexarm uses this decorator, which points numba's cache at a directory named
+after a hash of all of those modules' sources: any edit gives a fresh cache.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import os
+from pathlib import Path
+
+import numba
+
+COMPILED_MODULES = ("flexarm_msgs_cfg.kernels", "flexarm_plant.plant", "flexarm_controller.law",
+                    "flexarm_controller.trajectories", "flexarm_tools.simulation")
+
+
+def _sources_hash() -> str:
+    h = hashlib.sha256()
+    for name in COMPILED_MODULES:
+        try:
+            spec = importlib.util.find_spec(name)
+        except ModuleNotFoundError:   # e.g. a driver's machine without flexarm_tools
+            spec = None
+        if spec is not None and spec.origin:
+            h.update(name.encode())
+            h.update(Path(spec.origin).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _cache_dir() -> str:
+    base = os.environ.get("NUMBA_CACHE_DIR") or str(Path.home() / ".cache" / "flexarm" / "numba")
+    return str(Path(base) / _sources_hash())
+
+
+numba.config.CACHE_DIR = _cache_dir()
+
+
+def njit(func):
+    """numba.njit(cache=True) into the source-hashed cache directory."""
+    return numba.njit(cache=True)(func)

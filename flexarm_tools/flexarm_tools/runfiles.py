@@ -1,0 +1,83 @@
+"""The files of a run directory, written the same way by every driver (offline or ROS).
+
+run.csv (the columns of `simulation.CSV_COLUMNS`), summary.json (`summary.summarize`) and
+scenario.yaml (the resolved parameters).
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from flexarm_msgs_cfg.params import ParameterError
+from flexarm_msgs_cfg.scenario import Scenario, scenario_to_dict
+
+from .simulation import COLUMNS, CSV_COLUMNS
+from .summary import summarize
+
+
+def log_every(rate_hz: float, log_rate_hz: float | None) -> int:
+    """Rows are thinned to every n-th sample; --log-rate must divide the control rate."""
+    if log_rate_hz is None:
+        return 1
+    if not (log_rate_hz > 0 and math.isfinite(log_rate_hz)) or log_rate_hz > rate_hz:
+        raise ParameterError(f"log-rate: must be > 0 and <= the control rate {rate_hz:g} Hz, "
+                             f"got {log_rate_hz!r}")
+    n = round(rate_hz / log_rate_hz)
+    if abs(n * log_rate_hz - rate_hz) > 1e-9 * rate_hz:
+        raise ParameterError(f"log-rate: {log_rate_hz:g} Hz does not divide the control rate "
+                             f"{rate_hz:g} Hz")
+    return int(n)
+
+
+def write_csv(path: Path, log: np.ndarray) -> None:
+    """run.csv: the required columns, floats written exactly (17 significant digits)."""
+    np.savetxt(path, log[:, :len(CSV_COLUMNS)], delimiter=",", fmt="%.17g",
+               header=",".join(CSV_COLUMNS), comments="")
+
+
+def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
+    with open(path) as fh:
+        header = fh.readline().strip().split(",")
+    return header, np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+
+
+def write_run(out: Path, scen: Scenario, log: np.ndarray, error: str = "") -> dict:
+    """Write run.csv, summary.json and scenario.yaml into ``out``; returns the summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "run.csv", log)
+    with open(out / "scenario.yaml", "w") as fh:
+        yaml.safe_dump(scenario_to_dict(scen), fh, sort_keys=False)
+    summary = summarize(log, COLUMNS[:log.shape[1]], scen.plant_model(),
+                        constant_theta_d=scen.trajectory.get("kind") == "constant",
+                        scenario=scen.name, law=scen.controller.law,
+                        discretization=scen.controller.discretization,
+                        rate_hz=scen.controller.rate_hz, error=error)
+    with open(out / "summary.json", "w") as fh:
+        json.dump(summary, fh, indent=1)
+    return summary
+
+
+def print_summary(s: dict, file=sys.stderr) -> None:
+    """A few lines a user reads after a run."""
+    e = s["end"]
+    print(f"  end: theta = [{e['theta_deg'][0]:.4f}, {e['theta_deg'][1]:.4f}] deg, "
+          f"delta_d = [{e['delta_d11']:.6g}, {e['delta_d12']:.6g}, {e['delta_d21']:.6g}, "
+          f"{e['delta_d22']:.6g}] m", file=file)
+    if "delta_d_end" in s:
+        r = s["delta_d_end"]["relative_error_vs_exact"]
+        rp = s["delta_d_end"]["relative_error_vs_paper"]
+        print(f"  delta_d end vs -K^-1 g_delta: max rel. error {max(r):.2e}; vs (3.52): "
+              f"{max(rp):.2e}", file=file)
+    pk = s["peak_torque"]
+    print(f"  peak torque: tau1 {pk['tau1']['value']:.4f} N m at {pk['tau1']['t']:.4f} s, "
+          f"tau2 {pk['tau2']['value']:.4f} N m at {pk['tau2']['t']:.4f} s", file=file)
+    r = s["rms_error_last_half"]
+    print("  RMS error (last half): " + ", ".join(f"{k} {v:.2e}" for k, v in r.items()), file=file)
+    st = s["settling"]
+    print("  settling (2 % of peak error): " + ", ".join(
+        f"{k} {v['settling_time']:.2f} s" for k, v in st.items()), file=file)

@@ -1,0 +1,145 @@
+"""The model of appendix 6 against physics and an independent transcription (SPEC section 2)."""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flexarm_msgs_cfg import kernels
+from flexarm_msgs_cfg.robot import load_robot
+
+VECTORS = Path(__file__).resolve().parents[1] / "tests" / "data" / "model.json"
+SHARED_VECTORS = Path("/work/shared/vectors/model.json")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_robot()
+
+
+def random_states(n, seed=1, theta2_span=1.2, delta_span=(0.08, 0.01, 0.01, 0.001)):
+    """States like those the runs visit: theta2 within +-theta2_span, deltas within the spans."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        q = np.concatenate([[rng.uniform(-math.pi, math.pi), rng.uniform(-theta2_span, theta2_span)],
+                            rng.uniform(-1, 1, 4) * np.array(delta_span)])
+        qd = rng.normal(size=6) * np.array([2, 2, 0.5, 0.1, 0.1, 0.02])
+        yield q, qd
+
+
+def test_against_independent_transcription(model):
+    """H, C q' and g at six states, K and D, as computed by an independent implementation."""
+    path = VECTORS if VECTORS.exists() else SHARED_VECTORS
+    v = json.loads(path.read_text())
+    np.testing.assert_allclose(model.K, v["K_diag"], rtol=1e-12)
+    np.testing.assert_allclose(model.D, v["D_diag"], rtol=1e-12)
+    for case in v["cases"]:
+        q, qd = np.array(case["q"]), np.array(case["qd"])
+        np.testing.assert_allclose(model.H(q), case["H"], atol=1e-13)
+        np.testing.assert_allclose(model.C(q, qd) @ qd, case["C_qd"], atol=1e-13)
+        np.testing.assert_allclose(model.g(q), case["g"], atol=1e-12)
+
+
+def test_stiffness_and_damping_from_appendix(model):
+    """k = omega^2 M, d_jj = 0.1 sqrt(k_jj) on the elastic coordinates, no joint friction."""
+    omega = 2 * math.pi * np.array([1.40, 5.10, 5.21, 32.46])
+    np.testing.assert_allclose(model.K, omega ** 2 * 0.5, rtol=1e-14)
+    np.testing.assert_array_equal(model.D[:2], 0.0)
+    np.testing.assert_allclose(model.D[2:], 0.1 * np.sqrt(model.K), rtol=1e-14)
+
+
+def test_H_symmetric_positive_definite(model):
+    for q, _ in random_states(300):
+        H = model.H(q)
+        np.testing.assert_array_equal(H, H.T)
+        assert np.linalg.eigvalsh(H).min() > 0
+
+
+def test_H_independent_of_theta1(model):
+    q = np.array([0.3, 0.7, 0.05, -0.01, 0.004, 1e-4])
+    q2 = q.copy()
+    q2[0] = -2.0
+    np.testing.assert_array_equal(model.H(q), model.H(q2))
+
+
+def test_H_loses_positive_definiteness_where_spec_says(model):
+    """SPEC section 7: with theta2 at +-90 deg H is lost at |delta11| ~ 0.16 or |delta12| ~ 0.15;
+    at theta2 = 0 it does not depend on delta."""
+    def first_loss(theta2, index):
+        for d in np.linspace(0, 0.4, 4001):
+            for sign in (1, -1):
+                q = np.array([0, theta2, 0, 0, 0, 0.0])
+                q[index] = sign * d
+                if np.linalg.eigvalsh(model.H(q)).min() <= 0:
+                    return d
+        return None
+    for theta2 in (math.pi / 2, -math.pi / 2):
+        assert first_loss(theta2, 2) == pytest.approx(0.16, abs=0.005)
+        assert first_loss(theta2, 3) == pytest.approx(0.155, abs=0.005)
+    np.testing.assert_array_equal(model.H(np.zeros(6)), model.H(np.array([0, 0, 0.3, -0.3, 1, 1])))
+
+
+def test_Hdot_minus_2C_skew_symmetric(model):
+    """Eigenschaft 2.3 with Hdot by central differences along q'."""
+    for q, qd in random_states(50, seed=2):
+        e = 1e-6
+        Hdot = (model.H(q + e * qd) - model.H(q - e * qd)) / (2 * e)
+        N = Hdot - 2 * model.C(q, qd)
+        scale = np.abs(Hdot).max() + 1e-12
+        assert np.abs(N + N.T).max() <= 1e-8 * scale + 1e-12
+
+
+def test_g_is_gradient_of_potential(model):
+    for q, _ in random_states(50, seed=3):
+        e = 1e-6
+        grad = np.array([(model.U_g(q + e * ei) - model.U_g(q - e * ei)) / (2 * e)
+                         for ei in np.eye(6)])
+        np.testing.assert_allclose(model.g(q), grad, atol=1e-8)
+
+
+def test_energy_balance_pointwise(model):
+    """dE/dt = q'^T (u - D q') along the dynamics (2.11), at random states and torques."""
+    rng = np.random.default_rng(4)
+    for q, qd in random_states(50, seed=4):
+        u = np.concatenate([rng.normal(size=2) * 3, np.zeros(4)])
+        qdd = model.forward_dynamics(q, qd, u)
+        e = 1e-6
+        dE = (model.energy(q + e * qd, qd + e * qdd) - model.energy(q - e * qd, qd - e * qdd)) / (2 * e)
+        assert dE == pytest.approx(qd @ (u - model.D * qd), rel=1e-6, abs=1e-8)
+
+
+def test_compiled_kernels_match_reference(model):
+    """The numba kernels evaluate the same formulas as the numpy reference."""
+    H, T1, M, C = (np.empty((6, 6)) for _ in range(4))
+    v6, out, g = np.empty(6), np.empty(6), np.empty(6)
+    packed = kernels.pack(model.A0, model.A1, model.B)
+    for q, qd in random_states(30, seed=5):
+        kernels.mass_matrix(model.A0, model.A1, model.B, q, H, T1)
+        np.testing.assert_allclose(H, model.H(q), atol=1e-14)
+        np.testing.assert_allclose(T1, model.dH(q)[1], atol=1e-14)
+        s2 = math.sin(q[1])
+        v = np.random.default_rng(0).normal(size=6)
+        kernels.coriolis_times(model.B, s2, T1, qd, v, out, M, v6)
+        np.testing.assert_allclose(out, model.C(q, qd) @ v, atol=1e-13)
+        kernels.coriolis_matrix(model.B, s2, T1, qd, C, v6)
+        np.testing.assert_allclose(C, model.C(q, qd), atol=1e-13)
+        kernels.gravity(model.gc, q, g)
+        np.testing.assert_allclose(g, model.g(q), atol=1e-13)
+        assert kernels.energy(model.A0, model.A1, model.B, model.gc, model.K_e, q, qd) == \
+            pytest.approx(model.energy(q, qd), abs=1e-13)
+        u = np.array([1.5, -0.7])
+        qdd = np.empty(6)
+        ok = kernels.accel_packed(*packed, model.gc, model.K_e, model.D, np.concatenate([q, qd]),
+                                  u, qdd, np.empty((6, 6)), np.empty((6, 6)), np.empty((4, 6)))
+        assert ok
+        np.testing.assert_allclose(qdd, model.forward_dynamics(q, qd, np.r_[u, 0, 0, 0, 0]),
+                                   rtol=1e-10, atol=1e-10)
+
+
+def test_cholesky_reports_loss_of_definiteness():
+    A = np.eye(6)
+    A[3, 3] = -1e-3
+    assert not kernels.cholesky_solve(A, np.ones(6), np.empty(6), np.empty((6, 6)), 6)
+    A[3, 3] = np.nan
+    assert not kernels.cholesky_solve(A, np.ones(6), np.empty(6), np.empty((6, 6)), 6)
