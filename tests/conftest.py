@@ -1,0 +1,117 @@
+"""Shared pytest fixtures of flexarm.
+
+* DDS never leaves loopback: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST is forced for the test
+  process and every subprocess started with ``ros_env``.
+* ROS domains never collide: every worker of a run (pytest-xdist) owns its own block of domain
+  ids in 1..100; the first id of the block is the worker's default (``os.environ`` at import,
+  for in-process rclpy in tests that do not ask for a domain), the others are handed out one per
+  test by ``ros_domain_id`` / ``ros_env``. The blocks are shifted by an offset drawn from the run's
+  id, so two runs at the same time rarely share a domain. Set FLEXARM_DOMAIN_BASE (0..99) to
+  choose the offset.
+* ``ros_env`` is a copy of ``os.environ`` with the venv and the colcon install space
+  (ros_ws/install) set up, so subprocesses can run ``ros_ws/install/<pkg>/lib/<pkg>/<exe>`` (or
+  ``scripts/ros2run``) directly. It also sets ROS_DOMAIN_ID of the test process to the same
+  domain for the test's duration, so an in-process rclpy node (``rclpy.init()`` inside the test)
+  talks to the test's subprocesses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("flexarm_msgs_cfg", "flexarm_plant", "flexarm_controller", "flexarm_tools")
+INSTALL = REPO_ROOT / "ros_ws" / "install"
+VENV = REPO_ROOT / ".venv"
+PYVER = f"python{sys.version_info.major}.{sys.version_info.minor}"
+
+DOMAIN_MIN, DOMAIN_MAX = 1, 100
+_N_DOMAINS = DOMAIN_MAX - DOMAIN_MIN + 1
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("NUMBA_CACHE_DIR", str(VENV / "numba_cache"))
+
+
+def _worker_index_and_count() -> tuple[int, int]:
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")  # "gw3" under xdist, unset otherwise
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    index = int(worker[2:]) if worker.startswith("gw") and worker[2:].isdigit() else 0
+    return index, max(count, 1)
+
+
+def _run_offset() -> int:
+    if os.environ.get("FLEXARM_DOMAIN_BASE", "").strip():
+        return int(os.environ["FLEXARM_DOMAIN_BASE"]) % _N_DOMAINS
+    # Same for all workers of one xdist run; without xdist, the pytest process id.
+    run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
+    return int(hashlib.sha256(run_id.encode()).hexdigest(), 16) % _N_DOMAINS
+
+
+_WORKER, _WORKERS = _worker_index_and_count()
+_BLOCK = max(_N_DOMAINS // _WORKERS, 1)
+_OFFSET = _run_offset()
+
+
+def _domain(slot: int) -> int:
+    """Domain id of slot `slot` (0.._BLOCK-1) of this worker's block, in DOMAIN_MIN..DOMAIN_MAX."""
+    return DOMAIN_MIN + (_OFFSET + _WORKER * _BLOCK + slot % _BLOCK) % _N_DOMAINS
+
+
+# Slot 0: the worker's default domain; slots 1.._BLOCK-1 cycle through the tests of this worker.
+WORKER_DEFAULT_DOMAIN = _domain(0)
+os.environ["ROS_DOMAIN_ID"] = str(WORKER_DEFAULT_DOMAIN)
+_test_slots = itertools.cycle(range(1, _BLOCK)) if _BLOCK > 1 else itertools.repeat(0)
+
+
+def _prepend(env: dict, var: str, *entries: str) -> None:
+    old = [p for p in env.get(var, "").split(os.pathsep) if p]
+    env[var] = os.pathsep.join(list(entries) + [p for p in old if p not in entries])
+
+
+def install_space_env(base: dict | None = None, domain_id: int | None = None) -> dict:
+    """A copy of `base` (default os.environ) with the venv + colcon install space (what
+    scripts/env.sh sets), loopback-only DDS and, if given, ROS_DOMAIN_ID=domain_id."""
+    env = dict(os.environ if base is None else base)
+    prefixes = [str(INSTALL / p) for p in reversed(PACKAGES)]  # last built first, like colcon
+    env["VIRTUAL_ENV"] = str(VENV)
+    _prepend(env, "PATH", str(VENV / "bin"))
+    _prepend(env, "AMENT_PREFIX_PATH", *prefixes, str(VENV))
+    _prepend(env, "CMAKE_PREFIX_PATH", *prefixes, str(VENV))
+    _prepend(env, "PYTHONPATH", *[f"{p}/lib/{PYVER}/site-packages" for p in prefixes])
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.setdefault("MPLBACKEND", "Agg")
+    env.setdefault("NUMBA_CACHE_DIR", str(VENV / "numba_cache"))
+    env["PYTHONUNBUFFERED"] = "1"  # subprocess output arrives while the test runs
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    return env
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    """The repository root (Path)."""
+    return REPO_ROOT
+
+
+@pytest.fixture
+def ros_domain_id(monkeypatch) -> int:
+    """A ROS_DOMAIN_ID (1..100) no other test running at the same time uses; also set in
+    os.environ for the duration of the test (for in-process rclpy.init())."""
+    domain = _domain(next(_test_slots))
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return domain
+
+
+@pytest.fixture
+def ros_env(ros_domain_id) -> dict:
+    """Environment dict for subprocesses of this test: os.environ + venv + colcon install space,
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and this test's own ROS_DOMAIN_ID."""
+    return install_space_env(domain_id=ros_domain_id)
