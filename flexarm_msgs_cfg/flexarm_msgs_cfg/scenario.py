@@ -68,11 +68,17 @@ def read_controller(sec: Section, base: ControllerConfig | None = None) -> Contr
     if sec.has("model_damping_factor") and sec.raw("model_damping_factor") is not None:
         kw["model_damping_factor"] = sec.number("model_damping_factor", nonnegative=True)
     cfg = replace(c, **kw)
-    ns = round(1e9 / cfg.rate_hz)
-    if abs(ns * cfg.rate_hz - 1e9) > 1e-6 * 1e9:
-        raise ParameterError(f"{sec.source}{sec.path}.rate: {cfg.rate_hz!r} Hz does not give a "
-                             "whole number of nanoseconds per sample")
+    check_rate(cfg.rate_hz, f"{sec.source}{sec.path}.rate")
     return cfg
+
+
+def check_rate(rate_hz: float, key: str = "rate") -> None:
+    """Stamps are integer nanoseconds: the sample period must be a whole number of them."""
+    if not (rate_hz > 0 and math.isfinite(rate_hz)):
+        raise ParameterError(f"{key}: must be > 0, got {rate_hz!r}")
+    if abs(1e9 / rate_hz - round(1e9 / rate_hz)) > 1e-6:
+        raise ParameterError(f"{key}: {rate_hz!r} Hz does not give a whole number of "
+                             "nanoseconds per sample")
 
 
 def load_controller(path=DEFAULT_GAINS) -> ControllerConfig:
@@ -114,8 +120,7 @@ class Scenario:
         """The same scenario with command-line overrides applied (validated)."""
         c = self.controller
         if rate_hz is not None:
-            if not (rate_hz > 0 and math.isfinite(rate_hz)):
-                raise ParameterError(f"rate: must be > 0, got {rate_hz!r}")
+            check_rate(rate_hz)
             c = replace(c, rate_hz=float(rate_hz))
         if discretization is not None:
             if discretization not in DISCRETIZATION_NAMES:
