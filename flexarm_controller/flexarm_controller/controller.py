@@ -11,7 +11,7 @@ import numpy as np
 from flexarm_msgs_cfg.robot import N, N_ELASTIC, RobotModel
 from flexarm_msgs_cfg.scenario import ControllerConfig
 
-from .law import DISCRETIZATIONS, LAWS, N_INTERNALS, STATUS_OK, control_step
+from .law import DISCRETIZATIONS, LAWS, N_INTERNALS, STATUS_OK, WORK_SHAPE, control_step
 from .trajectories import Trajectory
 
 
@@ -38,7 +38,7 @@ class Controller:
         self.t_origin = 0.0   # time origin of theta_d(t)
         self.t_start = 0.0    # time origin of the e^(-beta t) of (3.56): the last (re)start
         self._traj = np.empty(6)
-        self._w = np.empty((6, N, N))
+        self._w = np.empty(WORK_SHAPE)
 
     @property
     def kernel_args(self):

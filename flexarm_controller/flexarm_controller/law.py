@@ -45,19 +45,22 @@ N_INTERNALS = 20
 STATUS_OK, STATUS_NOT_PD = 0, 1
 
 
+WORK_SHAPE = (9, 6, 6)   # the work buffer `control_step` takes (no allocation per sample)
+
+
 @njit
 def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampled, h,
                  t, q, qd, traj, delta_d, ddelta_d, tau, internals, w):
     """One controller sample: torque (3.23) and delta_d'' from (3.24) or (3.57).
 
     traj = [theta_d (2), theta_d' (2), theta_d'' (2)] at t. delta_d, ddelta_d are the controller
-    state at t; they are advanced in place to t + h. ``w`` is a (6, 6, 6) work buffer.
+    state at t; they are advanced in place to t + h. ``w`` is a WORK_SHAPE work buffer.
     Returns STATUS_NOT_PD if H(q) (or H + h G) is not positive definite (a limit of the model).
     """
     Hm, T1, Cm, L, M, Ht = w[0], w[1], w[2], w[3], w[4], w[5]
-    v = np.empty((10, N))
-    qt, qtd, qrd, s, nvec, wv, Wv, grav, tmp, qrdd = (v[0], v[1], v[2], v[3], v[4], v[5], v[6],
-                                                      v[7], v[8], v[9])
+    qt, qtd, qrd, s, nvec, wv = w[6, 0], w[6, 1], w[6, 2], w[6, 3], w[6, 4], w[6, 5]
+    Wv, grav, tmp, qrdd, Cv, tmp2 = w[7, 0], w[7, 1], w[7, 2], w[7, 3], w[7, 4], w[7, 5]
+    rhs, f, ddr = w[8, 0, :NE], w[8, 1, :NE], w[8, 2, :NE]
     # errors (3.2)-(3.7); q_d = [theta_d, delta_d]
     for i in range(N):
         if i < 2:
@@ -74,29 +77,33 @@ def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampl
         return STATUS_NOT_PD
     s2 = math.sin(q[1])
     gravity(gc, q, grav)
-    # n = C q' + K_e q + D q' + g ; w = -(C + D + K_p) s - K_e q~
-    coriolis_times(B, s2, T1, qd, qd, nvec, M, tmp)
-    coriolis_times(B, s2, T1, qd, s, wv, M, tmp)
-    for i in range(N):
-        nvec[i] += K_e[i] * q[i] + D[i] * qd[i] + grav[i]
-        wv[i] = -wv[i] - (D[i] + K_p[i]) * s[i] - K_e[i] * qt[i]
     # law 3.2 adds D_Delta delta_d' + f to the elastic rows (3.57); it is part of the feedback,
     # so `sampled` filters it with w (else it excites the stiff mode by O(h) each sample)
-    f = np.zeros(NE)
-    if law == 1:
-        for k in range(NE):
+    for k in range(NE):
+        f[k] = 0.0
+        if law == 1:
             # (3.56): f = -delta_d' d (delta_d' s_delta) / (|delta_d' s_delta| + eps e^(-beta t))
             p = ddelta_d[k] * s[2 + k]
             f[k] = -ddelta_d[k] * D_Delta[k] * p / (abs(p) + eps[k] * math.exp(-beta[k] * t))
-            wv[2 + k] += D_Delta[k] * ddelta_d[k] + f[k]
     if sampled:
-        # W = H (H + h G)^-1 w with G = C + D + K_p
+        # n = C q' + K_e q + D q' + g ;  w = -(C + D + K_p) s - K_e q~ (+ D_Delta delta_d' + f)
         coriolis_matrix(B, s2, T1, qd, Cm, tmp)
+        for i in range(N):
+            cq = 0.0
+            cs = 0.0
+            for j in range(N):
+                cq += Cm[i, j] * qd[j]
+                cs += Cm[i, j] * s[j]
+            nvec[i] = cq + K_e[i] * q[i] + D[i] * qd[i] + grav[i]
+            wv[i] = -cs - (D[i] + K_p[i]) * s[i] - K_e[i] * qt[i]
+        if law == 1:
+            for k in range(NE):
+                wv[2 + k] += D_Delta[k] * ddelta_d[k] + f[k]
+        # W = H (H + h G)^-1 w with G = C + D + K_p (not symmetric: pivoted elimination)
         for i in range(N):
             for j in range(N):
                 Ht[i, j] = Hm[i, j] + h * Cm[i, j]
             Ht[i, i] += h * (D[i] + K_p[i])
-        # H + hG is not symmetric (C is not); solve by Gaussian elimination with pivoting
         if not _solve_general(Ht, wv, tmp, M):
             return STATUS_NOT_PD
         for i in range(N):
@@ -105,20 +112,25 @@ def control_step(A0, A1, B, gc, K_e, D, K_p, Lam, D_Delta, eps, beta, law, sampl
                 acc += Hm[i, j] * tmp[j]
             Wv[i] = acc
     else:
+        # direct: n + w = C q_r' + D q_r' + K_e q_d + g - K_p s (+ D_Delta delta_d' + f), as (3.8)
+        coriolis_times(B, s2, T1, qd, qrd, Cv, M, tmp2)
         for i in range(N):
-            Wv[i] = wv[i]
+            nvec[i] = (Cv[i] + D[i] * qrd[i] + K_e[i] * (q[i] - qt[i]) + grav[i]
+                       - K_p[i] * s[i])
+            Wv[i] = 0.0
+        if law == 1:
+            for k in range(NE):
+                nvec[2 + k] += D_Delta[k] * ddelta_d[k] + f[k]
     # theta_r'' = theta_d'' - Lambda_theta theta~'
     for i in range(2):
         qrdd[i] = traj[4 + i] - Lam[i] * qtd[i]
     # elastic rows: H_dd delta_r'' = -[n_d + H_dt theta_r'' + W_d]
-    rhs = np.empty(NE)
     for k in range(NE):
         i = 2 + k
         rhs[k] = nvec[i] + Wv[i] + Hm[i, 0] * qrdd[0] + Hm[i, 1] * qrdd[1]
     for a in range(NE):
         for b in range(NE):
             Ht[a, b] = Hm[2 + a, 2 + b]
-    ddr = np.empty(NE)
     if not cholesky_solve(Ht, rhs, ddr, L, NE):
         return STATUS_NOT_PD
     for k in range(NE):

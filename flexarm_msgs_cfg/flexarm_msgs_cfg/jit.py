@@ -40,5 +40,6 @@ numba.config.CACHE_DIR = _cache_dir()
 
 
 def njit(func):
-    """numba.njit(cache=True) into the source-hashed cache directory."""
-    return numba.njit(cache=True)(func)
+    """numba.njit(cache=True) into the source-hashed cache directory; numpy's error model (a
+    division by zero gives inf/nan, which the callers check, instead of a branch per division)."""
+    return numba.njit(cache=True, error_model="numpy")(func)

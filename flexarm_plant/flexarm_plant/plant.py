@@ -26,16 +26,18 @@ class PlantError(RuntimeError):
     """The plant cannot continue: H lost positive definiteness or a number is not finite."""
 
 
+def rk4_work():
+    """The work buffers of `rk4_hold` (allocated once per caller, not per step)."""
+    return (np.empty((N, N)), np.empty((N, N)), np.empty((4, N)), np.empty((4, 2 * N)),
+            np.empty(2 * N))
+
+
 @njit
-def rk4_hold(ei, ej, a0, a1, Bp, gc, K_e, D, x, tau, dt, nsub, out):
+def rk4_hold(ei, ej, a0, a1, Bp, gc, K_e, D, x, tau, dt, nsub, out, H, L, wv, k, yt):
     """Advance x = [q, q'] by ``dt`` under constant ``tau`` with ``nsub`` RK4 steps into ``out``.
 
-    Returns a STATUS_* code; on failure ``out`` holds the last good state."""
-    H = np.empty((N, N))
-    L = np.empty((N, N))
-    wv = np.empty((4, N))
-    k = np.empty((4, 2 * N))   # the four stages
-    yt = np.empty(2 * N)
+    H, L, wv, k, yt are work buffers (`rk4_work`). Returns a STATUS_* code; on failure ``out``
+    holds the last good state."""
     h = dt / nsub
     for i in range(2 * N):
         out[i] = x[i]
@@ -75,6 +77,7 @@ class Plant:
         self._args = pack(m.A0, m.A1, m.B) + (np.ascontiguousarray(m.gc),
                                               np.ascontiguousarray(m.K_e),
                                               np.ascontiguousarray(m.D))
+        self._work = rk4_work()
 
     @property
     def kernel_args(self):
@@ -90,7 +93,8 @@ class Plant:
         if tau.shape != (2,) or not np.all(np.isfinite(tau)):
             raise PlantError(f"tau: expected 2 finite values, got {tau!r}")
         out = np.empty(2 * N)
-        status = rk4_hold(*self._args, x, tau, float(dt), substeps_for(dt, self.max_substep), out)
+        status = rk4_hold(*self._args, x, tau, float(dt), substeps_for(dt, self.max_substep), out,
+                          *self._work)
         check_status(status, out)
         return out
 

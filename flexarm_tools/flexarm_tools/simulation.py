@@ -19,12 +19,12 @@ import numpy as np
 from flexarm_msgs_cfg.jit import njit
 
 from flexarm_controller.controller import Controller
-from flexarm_controller.law import STATUS_OK as CTRL_OK, control_step
+from flexarm_controller.law import STATUS_OK as CTRL_OK, WORK_SHAPE, control_step
 from flexarm_controller.trajectories import trajectory_from_config, traj_eval
 from flexarm_msgs_cfg.params import Section
 from flexarm_msgs_cfg.robot import N
 from flexarm_msgs_cfg.scenario import Scenario
-from flexarm_plant.plant import Plant, STATUS_OK as PLANT_OK, check_status, rk4_hold, substeps_for
+from flexarm_plant.plant import Plant, STATUS_OK as PLANT_OK, rk4_hold, substeps_for
 
 CSV_COLUMNS = ("t theta1 theta2 delta11 delta12 delta21 delta22 dtheta1 dtheta2 ddelta11 ddelta12 "
                "ddelta21 ddelta22 theta_d1 theta_d2 delta_d11 delta_d12 delta_d21 delta_d22 "
@@ -120,7 +120,9 @@ def _loop(pa0, pa1, pa2, pa3, pa4, pa5, pa6, pa7, nsub,
     traj = np.empty(6)
     tau = np.empty(2)
     internals = np.empty(20)
-    w = np.empty((6, N, N))
+    w = np.empty(WORK_SHAPE)
+    H, Lw, wv, kst, yt = (np.empty((N, N)), np.empty((N, N)), np.empty((4, N)),
+                          np.empty((4, 2 * N)), np.empty(2 * N))
     dd_log = np.empty(4)
     d_log = np.empty(4)
     dt = dt_ns * 1e-9
@@ -139,7 +141,7 @@ def _loop(pa0, pa1, pa2, pa3, pa4, pa5, pa6, pa7, nsub,
         if k % log_every == 0:
             _row(log, r, t, x, traj, d_log, dd_log, tau)
             r += 1
-        st = rk4_hold(pa0, pa1, pa2, pa3, pa4, pa5, pa6, pa7, x, tau, dt, nsub, xn)
+        st = rk4_hold(pa0, pa1, pa2, pa3, pa4, pa5, pa6, pa7, x, tau, dt, nsub, xn, H, Lw, wv, kst, yt)
         if st != PLANT_OK:
             return 1, j
         for i in range(2 * N):

@@ -1,0 +1,144 @@
+"""The ROS interface both nodes share (SPEC section 8): topic names, types, QoS, joint names,
+node names and the schema of the node parameters. ROS-free (rclpy is imported only by `qos`).
+
+Topic names are relative (they follow a node namespace, e.g. ``__ns:=/arm1``), except ``/clock``
+and ``/diagnostics`` which are global by ROS convention; every name can be remapped with standard
+ROS remapping (``--ros-args -r joint_states:=/my/joint_states``).
+
+QoS of the data topics: reliable, keep-last `QOS_DEPTH`, transient-local. Transient-local makes a
+reader that matches late (discovery race at start-up, a recorder started after the nodes) still
+receive the samples it missed (up to the depth), and is compatible with volatile readers
+(``ros2 topic echo``, rviz, robot_state_publisher get the live stream only).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .robot import COORD_NAMES, JOINT_NAMES, MODE_NAMES
+
+__all__ = ["JOINT_NAMES", "MODE_NAMES", "COORD_NAMES"]
+
+# ---------------------------------------------------------------------------- nodes
+PLANT_NODE = "flexarm_plant"
+CONTROLLER_NODE = "flexarm_controller"
+
+# ---------------------------------------------------------------------------- topics
+JOINT_STATES = "joint_states"                        # plant -> controller: theta, theta', effort
+ELASTIC_STATES = "flexarm/elastic_states"            # plant -> controller: delta, delta'
+EFFORT_COMMAND = "flexarm/effort_command"            # controller -> plant: tau (JointState effort)
+EFFORT_CONTROLLER_COMMANDS = "effort_controller/commands"   # controller: [tau1, tau2] mirror
+DESIRED_STATE = "flexarm/desired_state"              # controller: q_d, q_d'
+CLOCK = "/clock"                                     # plant (lock-step): simulation time
+DIAGNOSTICS = "/diagnostics"                         # both: health
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    type: str            # ROS type name pkg/msg/Type
+    names: tuple = ()    # JointState names in the order the nodes write them
+    fields: tuple = ()   # JointState fields carrying one value per name
+
+
+TOPICS = {
+    "joint_states": Topic(JOINT_STATES, "sensor_msgs/msg/JointState", JOINT_NAMES,
+                          ("position", "velocity", "effort")),
+    "elastic_states": Topic(ELASTIC_STATES, "sensor_msgs/msg/JointState", MODE_NAMES,
+                            ("position", "velocity")),
+    "effort_command": Topic(EFFORT_COMMAND, "sensor_msgs/msg/JointState", JOINT_NAMES,
+                            ("effort",)),
+    "effort_controller_commands": Topic(EFFORT_CONTROLLER_COMMANDS,
+                                        "std_msgs/msg/Float64MultiArray"),
+    "desired_state": Topic(DESIRED_STATE, "sensor_msgs/msg/JointState", COORD_NAMES,
+                           ("position", "velocity")),
+    "clock": Topic(CLOCK, "rosgraph_msgs/msg/Clock"),
+    "diagnostics": Topic(DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray"),
+}
+
+# ---------------------------------------------------------------------------- QoS
+QOS_DEPTH = 1000         # samples a late or slow reader can still get (1000 lock-step steps)
+RECORDER_DEPTH = 100000  # a recorder's reader history (never overwrites what it has not taken)
+
+
+def qos(kind: str = "data"):
+    """rclpy QoSProfile: "data" (the state/command topics), "recorder" (a logging reader of the
+    data topics: deeper history, so a slow reader drops nothing it has received), "clock"
+    (reliable keep-last 10, volatile, like Gazebo's /clock), "diagnostics" (reliable, 10)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    if kind in ("data", "recorder"):
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                          depth=QOS_DEPTH if kind == "data" else RECORDER_DEPTH,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    if kind in ("clock", "diagnostics"):
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    raise ValueError(f"unknown QoS kind {kind!r}")
+
+
+def msg_class(topic_key: str):
+    """The rclpy message class of a topic of `TOPICS`."""
+    import importlib
+    pkg, _, name = TOPICS[topic_key].type.split("/")
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+# ---------------------------------------------------------------------------- timing
+MODES = ("lockstep", "realtime")
+
+
+def period_ns(rate_hz: float) -> int:
+    """Sample period in integer ns (the same as flexarm_tools.simulation.period_ns)."""
+    return int(round(1e9 / rate_hz))
+
+
+# ---------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class Param:
+    name: str
+    kind: str            # "string", "double", "int", "double_array", "bool"
+    default: object
+    nodes: tuple         # which nodes declare it ("plant", "controller")
+    description: str
+
+
+_BOTH = ("plant", "controller")
+PARAMETERS = (
+    Param("scenario", "string", "paper-3.1-constant", _BOTH,
+          "scenario name (paper-3.1-constant ...) or path of a scenario YAML (the files of "
+          "scripts/simulate)"),
+    Param("mode", "string", "lockstep", _BOTH,
+          "lockstep (deterministic, sim time) or realtime (wall clock)"),
+    Param("rate", "double", 0.0, _BOTH, "control rate in Hz; 0 = the scenario's"),
+    Param("discretization", "string", "", ("controller",),
+          "direct or sampled; empty = the scenario's"),
+    Param("law", "string", "", ("controller",), "control law 3.1 or 3.2; empty = the scenario's"),
+    Param("duration", "double", 0.0, ("plant",),
+          "simulated time in s; 0 = the scenario's; the plant stops after it"),
+    Param("K_p", "double_array", [], ("controller",), "diag(K_p), 6 values; [] = scenario's"),
+    Param("Lambda", "double_array", [], ("controller",), "diag(Lambda), 6 values; [] = scenario's"),
+    Param("eps", "double_array", [], ("controller",), "eps_ij of (3.56), 4 values; [] = scenario's"),
+    Param("beta", "double_array", [], ("controller",), "beta_ij of (3.56), 4 values; [] = scenario's"),
+    Param("D_Delta", "double_array", [], ("controller",),
+          "diag(D_Delta) of (3.57), 4 values; [] = scenario's"),
+    Param("initial_theta", "double_array", [], ("plant",), "theta(0) in rad, 2 values; [] = scenario's"),
+    Param("initial_delta", "double_array", [], ("plant",), "delta(0) in m, 4 values; [] = scenario's"),
+    Param("initial_dtheta", "double_array", [], ("plant",), "theta'(0) in rad/s, 2 values"),
+    Param("initial_ddelta", "double_array", [], ("plant",), "delta'(0) in m/s, 4 values"),
+    Param("state_timeout", "double", 1.0, ("plant",),
+          "s without an answer after which the plant re-publishes the current state"),
+    Param("min_subscribers", "int", 1, ("plant",),
+          "the plant starts when each state topic has this many subscriptions (e.g. 2 = "
+          "controller + recorder)"),
+    Param("exit_at_end", "bool", True, ("plant",), "exit after `duration` (else idle until stopped)"),
+    Param("stats_file", "string", "", ("plant",),
+          "write timing statistics (latency, missed periods) as JSON here at the end"),
+)
+
+# parameters rclpy itself declares (never refused as unknown)
+ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def parameters_of(node: str) -> tuple:
+    return tuple(p for p in PARAMETERS if node in p.nodes)
