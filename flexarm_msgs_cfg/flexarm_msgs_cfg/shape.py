@@ -19,8 +19,9 @@ arm hanging down):
 - link 2 starts at link 1's deformed tip (l_1, w_1(l_1)) and lives in the frame rotated by
   theta1 + w_1'(l_1) + theta2 -- the second joint sits on the tangent of link 1's tip, consistent
   with the t3 = phi'_11e delta11 + phi'_12e delta12 coupling in H; its point at x is (x, w_2(x)).
-The undeformed link lengths are l_1 and l_2 (the deflection is drawn perpendicular to the
-undeformed link, as in the linear assumed-modes model: no foreshortening).
+The deflection is drawn perpendicular to the undeformed link, as in the linear assumed-modes
+model (no foreshortening), and link 2 is turned by the small-angle tangent w_1'(l_1) itself (the
+drawn curve's tangent there is atan(w_1'(l_1)); they differ by O(w_1'^3)).
 """
 from __future__ import annotations
 
@@ -43,7 +44,9 @@ def hermite_deflection(l: float, w_tip, dw_tip, x):
 
 
 def tip_deflection(link: LinkParams, delta_pair):
-    """(w_i(l_i), w_i'(l_i)) = (sum_j phi_ije delta_ij, sum_j phi'_ije delta_ij); delta_pair (..., 2)."""
+    """(w_i(l_i), w_i'(l_i)) = (sum_j phi_ije delta_ij, sum_j phi'_ije delta_ij).
+
+    ``delta_pair``: (..., 2), the two modal amplitudes of the link."""
     d = np.asarray(delta_pair, float)
     return d @ np.asarray(link.phi_e, float), d @ np.asarray(link.dphi_e, float)
 
