@@ -1,0 +1,153 @@
+#!/usr/bin/env python3
+"""A fake flexarm hardware driver with one deliberate fault, for tests of check_driver.
+
+    python tests/fake_driver.py --fault NAME [--rate 1000] [--duration S]
+
+Publishes joint_states and flexarm/elastic_states like a driver (docs/hardware.md): serialized
+JointStates of a slow sine motion, stamped with the ROS time of the (scheduled) sample, both topics
+with the same stamp, reliable + transient-local keep-last 1000; /diagnostics at 1 Hz with the
+command counters; subscribes flexarm/effort_command and rejects (counts) invalid commands. It
+applies nothing: there is no arm. ``--fault`` breaks exactly one thing:
+
+  none                    the contract kept
+  wrong_names             joint_states names shoulder, elbow
+  wrong_order             elastic_states names link1_mode2, link1_mode1, link2_mode1, link2_mode2
+  nan_values              every 50th elastic_states carries a NaN position
+  short_arrays            joint_states position has 1 value for 2 names
+  stamps_backwards        every 250th sample is stamped 1 period before the previous one
+  mismatched_stamps       elastic_states stamps 250 us later than the joint_states ones
+  slow_rate               half the rate
+  no_elastic              no elastic_states publisher
+  best_effort_qos         state publishers best-effort
+  volatile_qos            state publishers volatile (the controller's transient-local reader
+                          does not match)
+  empty_elastic_velocity  elastic_states velocity empty (allowed: WARN only)
+  steady_clock_stamps     stamps from the monotonic (boot) clock instead of ROS time
+  no_diagnostics          no /diagnostics (WARN only)
+  no_command_input        no command subscription
+
+Stops after --duration s or on SIGINT/SIGTERM (exit code 0).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import time
+
+FAULTS = ("none", "wrong_names", "wrong_order", "nan_values", "short_arrays", "stamps_backwards",
+          "mismatched_stamps", "slow_rate", "no_elastic", "best_effort_qos", "volatile_qos",
+          "empty_elastic_velocity", "steady_clock_stamps", "no_diagnostics", "no_command_input")
+
+_stop = False
+
+
+def _on_signal(signum, frame):
+    global _stop
+    _stop = True
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--fault", choices=FAULTS, default="none")
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--duration", type=float, default=10.0)
+    args = ap.parse_args(argv)
+    fault = args.fault
+
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+    from rclpy.signals import SignalHandlerOptions
+
+    from flexarm_msgs_cfg import cdr, contract
+    from flexarm_msgs_cfg.node_support import WaitLoop, diagnostic_array
+    from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _on_signal)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = Node("fake_driver")
+    qos = contract.qos("data")
+    if fault == "best_effort_qos":
+        qos.reliability = ReliabilityPolicy.BEST_EFFORT
+    if fault == "volatile_qos":
+        qos.durability = DurabilityPolicy.VOLATILE
+    js_names = ("shoulder", "elbow") if fault == "wrong_names" else tuple(JOINT_NAMES)
+    es_names = tuple(MODE_NAMES)
+    if fault == "wrong_order":
+        es_names = (es_names[1], es_names[0]) + es_names[2:]
+    pub_js = node.create_publisher(contract.msg_class("joint_states"), contract.JOINT_STATES, qos)
+    pub_es = (None if fault == "no_elastic" else
+              node.create_publisher(contract.msg_class("elastic_states"), contract.ELASTIC_STATES,
+                                    qos))
+    pub_diag = (None if fault == "no_diagnostics" else
+                node.create_publisher(contract.msg_class("diagnostics"), contract.DIAGNOSTICS,
+                                      contract.qos("diagnostics")))
+
+    # the command side: validate and count (nothing is applied, there is no arm)
+    counters = {"rejected_commands": 0, "command_timeouts": 0, "accepted_commands": 0}
+    published = set()           # recent state stamps a command may answer
+    cmd_codec = cdr.JointStateCodec(JOINT_NAMES, ("effort",))
+    loop = WaitLoop(node)
+
+    def on_command(data, info):
+        try:
+            stamp, f = cmd_codec.decode(data)
+        except cdr.CdrError:
+            counters["rejected_commands"] += 1
+            return
+        if not all(math.isfinite(x) for x in f["effort"]) or stamp not in published:
+            counters["rejected_commands"] += 1
+            return
+        counters["accepted_commands"] += 1
+    if fault != "no_command_input":
+        loop.subscribe("effort_command", contract.EFFORT_COMMAND, qos, on_command)
+
+    rate = args.rate / 2 if fault == "slow_rate" else args.rate
+    period = contract.period_ns(rate)
+    clock = time.monotonic_ns if fault == "steady_clock_stamps" else time.time_ns
+    mono0 = time.monotonic_ns()
+    stamp0 = clock()
+    prev_stamp = None
+    next_diag = mono0
+    n = int(args.duration * rate)
+    for k in range(n):
+        loop.sleep_until(mono0 + k * period)
+        if _stop:
+            break
+        stamp = stamp0 + k * period
+        if fault == "stamps_backwards" and k % 250 == 249 and prev_stamp is not None:
+            stamp = prev_stamp - period
+        prev_stamp = stamp
+        t = k * period * 1e-9
+        s, c = math.sin(t), math.cos(t)
+        pos_js = [-math.pi / 2 + 0.1 * s, 0.1 * s]
+        if fault == "short_arrays":
+            pos_js = pos_js[:1]
+        pub_js.publish(cdr.encode_joint_state(stamp, js_names, pos_js, [0.1 * c, 0.1 * c],
+                                              [0.5 * s, 0.1 * s]))
+        if pub_es is not None:
+            d = [1e-3 * s, 1e-4 * s, 2e-4 * s, 1e-5 * s]
+            if fault == "nan_values" and k % 50 == 49:
+                d[0] = float("nan")
+            v = [] if fault == "empty_elastic_velocity" else [1e-3 * c, 1e-4 * c, 2e-4 * c,
+                                                                 1e-5 * c]
+            es_stamp = stamp + 250_000 if fault == "mismatched_stamps" else stamp
+            pub_es.publish(cdr.encode_joint_state(es_stamp, es_names, d, v))
+        published.add(stamp)
+        if len(published) > 100:
+            published.discard(min(published))
+        now = time.monotonic_ns()
+        if pub_diag is not None and now >= next_diag:
+            next_diag = now + 1_000_000_000
+            pub_diag.publish(diagnostic_array(node, time.time_ns(), 0, f"fake driver ({fault})",
+                                              dict(counters, rate_hz=rate)))
+    node.destroy_node()
+    rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

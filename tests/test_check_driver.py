@@ -1,0 +1,222 @@
+"""scripts/check_driver against fake drivers (tests/fake_driver.py) and the simulated plant.
+
+Each case runs a driver subprocess and `scripts/check_driver` (another subprocess) on the test's
+own ROS domain (`ros_env`), listens ~2 s and reads the JSON report. The fake driver with no fault
+and the plant node in real-time mode must pass; every broken fake driver must fail, and fail in
+the check that names its fault. This machine is shared and not real-time, so the wall-clock
+tolerances (latency, delivered rate) are relaxed for the test: `RELAXED`. What the fakes get
+wrong is never a timing quantity, except slow_rate (half the rate, far outside any tolerance)
+and steady_clock_stamps (stamps ~days off the ROS clock).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+FAKE = REPO / "tests" / "fake_driver.py"
+CHECK = REPO / "scripts" / "check_driver"
+PLANT_SRC = REPO / "flexarm_plant" / "flexarm_plant" / "plant_node.py"
+PLANT_EXE = REPO / "ros_ws" / "install" / "flexarm_plant" / "lib" / "flexarm_plant" / "plant_node"
+
+DURATION = 2.0
+# no wall-clock asserts on a shared 2-core machine: stalls of tens of ms happen
+RELAXED = ["--latency-p50-ms", "50", "--latency-p99-ms", "3000", "--rate-tol", "0.2"]
+TIMING = ("rate", "jitter", "latency")
+
+# fault -> (exit code, {check id: status that must be reported})
+FAULTS = {
+    "wrong_names": (1, {"joint_states.names": "FAIL"}),
+    "wrong_order": (1, {"elastic_states.names": "FAIL"}),
+    "nan_values": (1, {"elastic_states.finite": "FAIL"}),
+    "short_arrays": (1, {"joint_states.lengths": "FAIL"}),
+    "stamps_backwards": (1, {"joint_states.stamps": "FAIL", "elastic_states.stamps": "FAIL"}),
+    "mismatched_stamps": (1, {"pairing": "FAIL"}),
+    "slow_rate": (1, {"joint_states.rate": "FAIL", "elastic_states.rate": "FAIL"}),
+    "no_elastic": (1, {"elastic_states.topic": "FAIL", "elastic_states.qos": "FAIL",
+                       "elastic_states.samples": "FAIL", "pairing": "FAIL"}),
+    "best_effort_qos": (1, {"joint_states.qos": "FAIL", "elastic_states.qos": "FAIL"}),
+    "volatile_qos": (1, {"joint_states.qos": "FAIL", "elastic_states.qos": "FAIL"}),
+    "steady_clock_stamps": (1, {"joint_states.latency": "FAIL", "elastic_states.latency": "FAIL"}),
+    "no_command_input": (1, {"command_input": "FAIL"}),
+    "empty_elastic_velocity": (0, {"elastic_states.velocity": "WARN"}),
+    "no_diagnostics": (0, {"diagnostics": "WARN"}),
+}
+# words the measured value / detail of the failing check must contain
+WORDS = {
+    "wrong_names": ("joint_states.names", "shoulder"),
+    "wrong_order": ("elastic_states.names", "order"),
+    "nan_values": ("elastic_states.finite", "nan"),
+    "short_arrays": ("joint_states.lengths", "1 values for 2 names"),
+    "stamps_backwards": ("joint_states.stamps", "not increasing"),
+    "mismatched_stamps": ("pairing", "250 us"),
+    "best_effort_qos": ("joint_states.qos", "best_effort"),
+    "volatile_qos": ("elastic_states.qos", "volatile"),
+    "steady_clock_stamps": ("joint_states.latency", "not ROS time"),
+    "empty_elastic_velocity": ("elastic_states.velocity", "backward difference"),
+}
+
+
+@contextmanager
+def running(cmd, env):
+    """A background process, always stopped (SIGTERM, then SIGKILL) when the block ends."""
+    p = subprocess.Popen([str(c) for c in cmd], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def src_env(ros_env) -> dict:
+    """`ros_env` importing the packages from the source tree (no install space on PYTHONPATH:
+    a colcon rebuild started meanwhile by another scripts/ command cannot break the imports),
+    and no scripts/setup run inside scripts/check_driver (scripts/test did it)."""
+    env = dict(ros_env)
+    install = str(REPO / "ros_ws" / "install")
+    env["PYTHONPATH"] = ":".join(p for p in env.get("PYTHONPATH", "").split(":")
+                                 if p and not p.startswith(install))
+    env["FLEXARM_NO_SETUP"] = "1"
+    return env
+
+
+def check_driver(env, tmp_path, *extra, wait=8.0, duration=DURATION):
+    out = tmp_path / "report.json"
+    cmd = [str(CHECK), "--duration", str(duration), "--wait", str(wait), "--json", str(out),
+           *RELAXED, *extra]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120 + wait)
+    assert out.exists(), f"no report written (exit {p.returncode}):\n{p.stdout}\n{p.stderr}"
+    rep = json.loads(out.read_text())
+    return p.returncode, rep, p.stdout + p.stderr
+
+
+def statuses(rep) -> dict:
+    return {c["id"]: c["status"] for c in rep["checks"]}
+
+
+def _check(rep, cid) -> dict:
+    return next(c for c in rep["checks"] if c["id"] == cid)
+
+
+def test_fault_list_matches_fake_driver():
+    """Every fault of the fake driver is tested here (and nothing else)."""
+    sys.path.insert(0, str(FAKE.parent))
+    try:
+        import fake_driver
+    finally:
+        sys.path.pop(0)
+    assert set(fake_driver.FAULTS) == set(FAULTS) | {"none"}
+
+
+def test_passes_against_good_fake_driver(src_env, tmp_path):
+    with running([sys.executable, FAKE, "--fault", "none", "--duration", "60"], src_env) as drv:
+        rc, rep, out = check_driver(src_env, tmp_path)
+        assert drv.poll() is None, drv.stdout.read()
+    st = statuses(rep)
+    assert rc == 0, out
+    assert set(st.values()) == {"PASS"}, out
+    assert rep["result"] == "PASS"
+    for cid in ("joint_states.topic", "joint_states.qos", "joint_states.names", "pairing",
+                "elastic_states.velocity", "elastic_states.stamps", "joint_states.rate",
+                "joint_states.latency", "command_input", "diagnostics"):
+        assert cid in st, out
+    # the report is human-readable too: one line per check, the verdict last
+    assert out.strip().splitlines()[-1].startswith("result: PASS"), out
+
+
+@pytest.mark.parametrize("fault", sorted(FAULTS))
+def test_broken_fake_driver_is_caught(fault, src_env, tmp_path):
+    code, expected = FAULTS[fault]
+    with running([sys.executable, FAKE, "--fault", fault, "--duration", "60"], src_env) as drv:
+        rc, rep, out = check_driver(src_env, tmp_path, wait=5.0)
+        assert drv.poll() is None, drv.stdout.read()
+    st = statuses(rep)
+    for cid, want in expected.items():
+        assert st.get(cid) == want, f"{fault}: {cid} is {st.get(cid)}, expected {want}\n{out}"
+    assert rc == code, f"{fault}: exit code {rc}, expected {code}\n{out}"
+    # the failing check is named in the printed report
+    for cid, want in expected.items():
+        assert any(line.startswith(f"{want}  {cid}") for line in out.splitlines()), out
+    # and only the fault fails: every other non-timing check passes
+    for cid, s in st.items():
+        if cid in expected or cid.rsplit(".", 1)[-1] in TIMING:
+            continue
+        assert s == "PASS", f"{fault}: unrelated check {cid} is {s}\n{out}"
+    if fault in WORDS:
+        cid, word = WORDS[fault]
+        c = _check(rep, cid)
+        assert word.lower() in (c["measured"] + " " + c["detail"]).lower(), (fault, c)
+
+
+def test_usage_errors(src_env):
+    p = subprocess.run([str(CHECK), "--duration", "0"], env=src_env, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2
+    assert "--duration" in p.stderr
+
+
+# A zero-torque answer to every state, for a plant that waits for a controller before it runs
+# (the handshake of the first real-time sample). The checker itself never sends anything.
+RESPONDER = textwrap.dedent("""
+    import signal
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
+    from flexarm_msgs_cfg import cdr, contract
+    from flexarm_msgs_cfg.node_support import WaitLoop
+    stop = []
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *a: stop.append(1))
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = Node("zero_torque_responder")
+    q = contract.qos("data")
+    pub = node.create_publisher(contract.msg_class("effort_command"), contract.EFFORT_COMMAND, q)
+    codec = cdr.JointStateCodec(contract.JOINT_NAMES, ("effort",))
+    loop = WaitLoop(node)
+    def answer(data, info):
+        pub.publish(codec.encode(cdr.decode_joint_state(data).stamp_ns))
+    loop.subscribe("joint_states", contract.JOINT_STATES, q, answer)
+    loop.subscribe("elastic_states", contract.ELASTIC_STATES, q, lambda data, info: None)
+    while not stop:
+        loop.spin_once(50_000_000)
+    node.destroy_node()
+    rclpy.shutdown()
+""")
+
+
+def test_passes_against_simulated_plant_realtime(ros_env, src_env, tmp_path):
+    src = PLANT_SRC.read_text() if PLANT_SRC.exists() else ""
+    if "create_publisher" not in src or "realtime" not in src:
+        pytest.skip("flexarm_plant/plant_node.py is still a placeholder (no real-time publisher)")
+    if not PLANT_EXE.exists():
+        pytest.skip(f"{PLANT_EXE} not built (scripts/setup)")
+    plant = [PLANT_EXE, "--ros-args", "-p", "scenario:=paper-3.2-sine", "-p", "mode:=realtime",
+             "-p", "rate:=1000.0", "-p", "duration:=120.0"]
+    with running(plant, ros_env) as pl, \
+            running([sys.executable, "-c", RESPONDER], src_env) as rs:
+        rc, rep, out = check_driver(src_env, tmp_path, wait=60.0)
+        alive = pl.poll() is None
+        if not alive:
+            out += "\n--- plant output ---\n" + pl.stdout.read()
+        assert rs.poll() is None, rs.stdout.read()
+    assert alive, out
+    st = statuses(rep)
+    assert rc == 0, out
+    fails = [c for c, s in st.items() if s == "FAIL"]
+    assert not fails, out
+    for cid in ("joint_states.names", "elastic_states.names", "pairing", "joint_states.stamps",
+                "joint_states.rate", "elastic_states.velocity", "command_input"):
+        assert st[cid] == "PASS", out
