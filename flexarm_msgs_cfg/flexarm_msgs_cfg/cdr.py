@@ -66,9 +66,12 @@ class _Writer:
 
     def __init__(self):
         self.buf = bytearray(ENCAP_CDR_LE + b"\x00\x00")
+        self.padding = []        # (start, end) of alignment padding (other writers: any bytes)
 
     def align(self, n: int) -> None:
         pad = (-(len(self.buf) - _HDR)) % n
+        if pad:
+            self.padding.append((len(self.buf), len(self.buf) + pad))
         self.buf += b"\x00" * pad
 
     def u32(self, v: int) -> None:
@@ -208,20 +211,25 @@ def decode_joint_state(buf) -> JointStateRecord:
 class JointStateCodec:
     """Encode/decode JointStates with fixed ``names`` and fixed fields.
 
-    ``fields`` lists which of position/velocity/effort carry one value per name; the others are
-    empty. `encode` writes into a precomputed template; `decode` returns
-    ``(stamp_ns, {field: array})`` for the fields, from any JointState holding at least those
-    names with those fields filled (fast fixed-offset path for our own layout, the general
-    parser otherwise), else raises `CdrError` saying what is wrong.
+    ``fields`` lists which of position/velocity/effort carry one value per name in our layout;
+    the others are empty. `encode` writes into a precomputed template; `decode` returns
+    ``(stamp_ns, {field: array})`` for the ``required`` fields (default: all of ``fields``),
+    from any JointState holding at least those names with the required fields filled (fast
+    fixed-offset path for our own layout, the general parser otherwise), else raises `CdrError`
+    saying what is wrong.
     """
 
     def __init__(self, names: Sequence[str], fields: Sequence[str] = JOINT_STATE_FIELDS,
-                 frame_id: str = ""):
-        bad = [f for f in fields if f not in JOINT_STATE_FIELDS]
+                 frame_id: str = "", required: Sequence[str] | None = None):
+        bad = [f for f in list(fields) + list(required or ()) if f not in JOINT_STATE_FIELDS]
         if bad:
             raise ValueError(f"unknown JointState fields {bad}")
         self.names = tuple(names)
         self.fields = tuple(f for f in JOINT_STATE_FIELDS if f in fields)
+        req = self.fields if required is None else tuple(required)
+        self.required = tuple(f for f in JOINT_STATE_FIELDS if f in req)
+        if not set(self.required) <= set(self.fields):
+            raise ValueError(f"required fields {self.required} not all in fields {self.fields}")
         self.frame_id = frame_id
         n = len(self.names)
         self.n = n
@@ -244,10 +252,19 @@ class JointStateCodec:
                 self.offsets[f] = off
         self.template = bytes(w.buf)
         self.size = len(self.template)
+        self.padding = tuple(w.padding)
         self._buf = bytearray(self.template)
         self._view = {f: np.frombuffer(self._buf, dtype="<f8", count=n, offset=o)
                       for f, o in self.offsets.items()}
-        self._fixed_bytes = [(a, b, self.template[a:b]) for a, b in self._fixed]
+        # compare every structural byte of the fixed ranges, but no alignment padding
+        mask = np.zeros(self.size, bool)
+        for a, b in self._fixed:
+            mask[a:b] = True
+        for a, b in self.padding:
+            mask[a:b] = False
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.view(np.int8), [0]])))
+        self._fixed_bytes = [(int(a), int(b), self.template[a:b])
+                             for a, b in zip(edges[::2], edges[1::2])]
 
     # -- encode ---------------------------------------------------------------------------
     def encode(self, stamp_ns: int, **values) -> bytes:
@@ -274,8 +291,8 @@ class JointStateCodec:
         if self.is_own_layout(buf):
             sec, nsec = struct.unpack_from("<iI", buf, _HDR)
             return (sec * _NS + nsec,
-                    {f: np.frombuffer(buf, dtype="<f8", count=self.n, offset=o)
-                     for f, o in self.offsets.items()})
+                    {f: np.frombuffer(buf, dtype="<f8", count=self.n, offset=self.offsets[f])
+                     for f in self.required})
         return self.select(decode_joint_state(buf))
 
     def select(self, rec: JointStateRecord) -> tuple[int, dict]:
@@ -292,7 +309,7 @@ class JointStateCodec:
                                f"{list(self.names)})")
             idx = np.array([pos[nm] for nm in self.names])
         out = {}
-        for f in self.fields:
+        for f in self.required:
             a = getattr(rec, f)
             if len(a) != len(rec.names):
                 raise CdrError(f"{f} has {len(a)} values for {len(rec.names)} names "

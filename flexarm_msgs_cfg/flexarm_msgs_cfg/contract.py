@@ -132,6 +132,18 @@ PARAMETERS = (
           "the plant starts when each state topic has this many subscriptions (e.g. 2 = "
           "controller + recorder)"),
     Param("exit_at_end", "bool", True, ("plant",), "exit after `duration` (else idle until stopped)"),
+    Param("command_timeout", "double", 0.0, ("plant",),
+          "real-time mode: s without a fresh command after which zero torque is applied "
+          "(docs/hardware.md); 0 = hold the last command"),
+    Param("max_lag", "double", 0.002, ("plant",),
+          "real-time mode: a tick more than this late (s; a stall of the machine) drops the lost "
+          "wall time (simulated time slips behind the clock) instead of integrating the backlog "
+          "with stale commands"),
+    Param("effort_limit", "double_array", [], ("plant",),
+          "|tau_i| clamped to these 2 values (N m); [] = no limit"),
+    Param("sched_priority", "int", 0, _BOTH,
+          "real-time mode: run the node's threads SCHED_FIFO at this priority (1..99; needs the "
+          "permission); 0 = normal scheduling"),
     Param("stats_file", "string", "", ("plant",),
           "write timing statistics (latency, missed periods) as JSON here at the end"),
 )

@@ -111,6 +111,11 @@ class NodeParameters:
         raise AssertionError(p.kind)
 
 
+def check_vector(name, vals, n, positive=False, nonnegative=False) -> tuple:
+    """``vals`` (a parameter's value) as a tuple of ``n`` finite numbers, else `ParameterError`."""
+    return _vector(name, vals, n, positive, nonnegative)
+
+
 def _vector(name, vals, n, positive=False, nonnegative=False):
     if len(vals) != n:
         raise ParameterError(f"parameter {name} = {_fmt(vals)}: expected {n} values")
@@ -258,6 +263,36 @@ class WaitLoop:
             if left <= 0:
                 return
             self.spin_once(left)
+
+
+# ---------------------------------------------------------------------------- scheduling
+def realtime_scheduling(priority: int) -> str:
+    """SCHED_FIFO at ``priority`` (1..99) for every thread of this process (the DDS threads
+    included); returns "" or why it could not be done (then nothing changes)."""
+    import os
+    if not 1 <= priority <= 99:
+        return f"sched_priority {priority}: must be 1..99"
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    param = os.sched_param(priority)
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+        except (OSError, AttributeError) as exc:
+            return f"SCHED_FIFO {priority} not permitted: {exc}"
+    return ""
+
+
+def fine_timer_slack(ns: int = 1000) -> None:
+    """Timed waits of this thread overshoot by at most ~``ns`` instead of the default 50 us
+    (prctl PR_SET_TIMERSLACK; Linux only, silently nothing elsewhere)."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(29, int(ns), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
 
 
 # ---------------------------------------------------------------------------- diagnostics

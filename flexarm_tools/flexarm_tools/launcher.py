@@ -1,0 +1,416 @@
+"""scripts/run: one scenario through the two ROS nodes (separate processes), logged to run.csv.
+
+    scripts/run --scenario NAME [--mode lockstep|realtime] [--duration S] [--rate HZ]
+                [--discretization direct|sampled] [--law 3.1|3.2] [--log-rate HZ] --out DIR
+
+1. validates the scenario and the overrides (the same options as scripts/simulate);
+2. picks a ROS domain of its own (flock-ed, so concurrent runs never share one; --domain-id to
+   choose) with loopback-only discovery;
+3. writes DIR/params.yaml and starts, from the colcon install space (scripts/ros2run, i.e.
+   ros_ws/install/<pkg>/lib/<pkg>/<exe>), ``controller_node`` and ``plant_node``;
+4. logs the four row topics with an in-process rclpy subscriber (raw, reliable, transient-local,
+   deep history; the plant starts only when this logger and the controller are matched), so no
+   message is lost;
+5. waits for the plant to finish ``duration``, then stops the controller (SIGINT, then SIGTERM,
+   then SIGKILL after timeouts);
+6. writes DIR/run.csv (`runlog.rows_from_messages`: the columns and row convention of
+   scripts/simulate), summary.json, scenario.yaml, run_info.json (domain, exit codes, message
+   counts, plant timing statistics) and the node logs DIR/plant.log, DIR/controller.log.
+
+Exit code 0 if both nodes ended cleanly and (lock-step) every sample has a row; 1 otherwise;
+2 for invalid arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from flexarm_msgs_cfg import contract
+from flexarm_msgs_cfg.params import ParameterError
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("flexarm_msgs_cfg", "flexarm_plant", "flexarm_controller", "flexarm_tools")
+DOMAIN_RANGE = range(120, 220)        # tests (conftest) use 1..100
+_STAMP = struct.Struct("<iI")
+
+
+# ---------------------------------------------------------------------------- environment
+def find_root() -> Path:
+    """The repository (scripts/, ros_ws/): FLEXARM_ROOT, else this source tree."""
+    env = os.environ.get("FLEXARM_ROOT")
+    for cand in ([Path(env)] if env else []) + [REPO_ROOT, Path.cwd()]:
+        if (cand / "ros_ws").is_dir() or (cand / "scripts" / "ros2run").is_file():
+            return cand
+    return REPO_ROOT
+
+
+def install_env(root: Path, base: dict | None = None, domain_id: int | None = None) -> dict:
+    """``base`` (default os.environ) with the colcon install space first on the paths (what
+    ``source ros_ws/install/setup.bash`` does), loopback-only DDS and the domain."""
+    env = dict(os.environ if base is None else base)
+    inst = root / "ros_ws" / "install"
+    pyver = f"python{sys.version_info.major}.{sys.version_info.minor}"
+
+    def prepend(var, entries):
+        old = [p for p in env.get(var, "").split(os.pathsep) if p]
+        env[var] = os.pathsep.join(list(entries) + [p for p in old if p not in entries])
+    if inst.is_dir():
+        prefixes = [str(inst / p) for p in reversed(PACKAGES) if (inst / p).is_dir()]
+        prepend("AMENT_PREFIX_PATH", prefixes)
+        prepend("PYTHONPATH", [f"{p}/lib/{pyver}/site-packages" for p in prefixes])
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONUNBUFFERED"] = "1"
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    return env
+
+
+def node_command(root: Path, pkg: str, exe: str, from_source: bool = False) -> list[str]:
+    """argv starting ``exe`` of ``pkg``: scripts/ros2run (the install space, kept up to date),
+    else ros_ws/install/<pkg>/lib/<pkg>/<exe>, else (or with from_source) ``python -m``."""
+    module = {"plant_node": "flexarm_plant.plant_node",
+              "controller_node": "flexarm_controller.controller_node"}.get(exe)
+    if from_source and module:
+        return [sys.executable, "-m", module]
+    ros2run = root / "scripts" / "ros2run"
+    if ros2run.is_file():
+        return ["bash", str(ros2run), pkg, exe]
+    installed = root / "ros_ws" / "install" / pkg / "lib" / pkg / exe
+    if installed.is_file():
+        return [str(installed)]
+    if module:
+        return [sys.executable, "-m", module]
+    raise FileNotFoundError(f"no executable {exe} of {pkg} (looked for {installed})")
+
+
+class DomainLock:
+    """A ROS domain id no other run of this launcher uses at the same time (an flock in /tmp)."""
+
+    def __init__(self, domain_id: int | None = None):
+        self.fh = None
+        if domain_id is not None:
+            self.domain_id = domain_id
+            return
+        start = os.getpid() % len(DOMAIN_RANGE)
+        for i in range(len(DOMAIN_RANGE)):
+            d = DOMAIN_RANGE[(start + i) % len(DOMAIN_RANGE)]
+            fh = open(f"/tmp/flexarm-run-domain-{d}.lock", "w")
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                fh.close()
+                continue
+            self.fh, self.domain_id = fh, d
+            return
+        raise RuntimeError(f"no free ROS domain in {DOMAIN_RANGE}")
+
+    def release(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+
+
+# ---------------------------------------------------------------------------- logger
+class Logger:
+    """In-process raw subscriber of the row topics (its own rclpy context and domain)."""
+
+    TOPICS = ("joint_states", "elastic_states", "desired_state", "effort_command")
+
+    def __init__(self, domain_id: int):
+        import rclpy
+        import rclpy.signals
+        from rclpy.node import Node
+        from flexarm_msgs_cfg.node_support import WaitLoop
+        self.rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(args=[], context=self.context, domain_id=domain_id,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = Node("flexarm_run_logger", context=self.context,
+                         start_parameter_services=False, enable_rosout=False)
+        self.loop = WaitLoop(self.node)
+        self.subs = {}
+        self.data = {k: [] for k in self.TOPICS}
+        self.stamps = {k: set() for k in self.TOPICS}
+        self.last_message = time.monotonic()
+        q = contract.qos("recorder")
+        for key in self.TOPICS:
+            self.subs[key] = self.loop.subscribe(key, contract.TOPICS[key].name, q,
+                                                 self._handler(key))
+
+    def matched(self, keys) -> bool:
+        """True when every topic of ``keys`` has a matched publisher."""
+        return all(self.subs[k].get_publisher_count() >= 1 for k in keys)
+
+    def _handler(self, key):
+        store, stamps = self.data[key], self.stamps[key]
+
+        def handle(data, info):
+            store.append(data)
+            try:
+                sec, nsec = _STAMP.unpack_from(data, 4)
+                stamps.add(sec * 1_000_000_000 + nsec)
+            except struct.error:
+                pass
+            self.last_message = time.monotonic()
+        return handle
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            self.loop.spin_once(int(left * 1e9))
+
+    def complete(self, n: int) -> bool:
+        return all(len(s) >= n for s in self.stamps.values())
+
+    def counts(self) -> dict:
+        return {k: len(v) for k, v in self.data.items()}
+
+    def records(self):
+        from .runlog import record_from_cdr
+        from flexarm_msgs_cfg.cdr import CdrError
+        for key, items in self.data.items():
+            for data in items:
+                try:
+                    yield record_from_cdr(key, data)
+                except CdrError:
+                    continue
+
+    def close(self) -> None:
+        try:
+            self.node.destroy_node()
+        finally:
+            self.rclpy.shutdown(context=self.context)
+
+
+# ---------------------------------------------------------------------------- processes
+def stop_process(proc: subprocess.Popen, name: str, timeouts=(15.0, 5.0)) -> int:
+    """SIGINT, then SIGTERM, then SIGKILL, each after a timeout; returns the exit code."""
+    if proc.poll() is not None:
+        return proc.returncode
+    for sig, wait in ((signal.SIGINT, timeouts[0]), (signal.SIGTERM, timeouts[1])):
+        try:
+            proc.send_signal(sig)
+        except ProcessLookupError:
+            break
+        try:
+            return proc.wait(wait)
+        except subprocess.TimeoutExpired:
+            print(f"run: {name} did not stop on {signal.Signals(sig).name} within {wait:g} s",
+                  file=sys.stderr)
+    proc.kill()
+    return proc.wait()
+
+
+def write_params(path: Path, scen, mode: str, extra_plant: dict) -> None:
+    c = scen.controller
+    common = {"scenario": str(scen.source or scen.name), "mode": mode, "rate": float(c.rate_hz)}
+    ctrl = {"discretization": c.discretization, "law": c.law}
+    plant = {"duration": float(scen.duration), **extra_plant}
+    doc = {"flexarm_plant": {"ros__parameters": {**common, **plant}},
+           "flexarm_controller": {"ros__parameters": {**common, **ctrl}}}
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+
+
+def _tail(path: Path, n: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+class _Interrupted:
+    flag = False
+
+
+class _StartError(Exception):
+    pass
+
+
+def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = None,
+        timeout: float | None = None, from_source: bool = False, quiet: bool = False,
+        root: Path | None = None) -> dict:
+    """Run ``scen`` through the nodes; writes the run directory; returns run_info."""
+    from . import runfiles, runlog
+    root = root or find_root()
+    out.mkdir(parents=True, exist_ok=True)
+    c = scen.controller
+    period = contract.period_ns(c.rate_hz)
+    nsteps = int(round(scen.duration * 1e9 / period)) + 1
+    if timeout is None:
+        timeout = 120.0 + (nsteps / 200.0 if mode == "lockstep" else 2 * scen.duration)
+    lock = DomainLock(domain_id)
+    dom = lock.domain_id
+    env = install_env(root, domain_id=dom)
+    env["FLEXARM_NO_SETUP"] = "1"        # scripts/run ran scripts/setup already
+    stats_file = out / "plant_stats.json"
+    if stats_file.exists():
+        stats_file.unlink()
+    params = out / "params.yaml"
+    write_params(params, scen, mode, {"stats_file": str(stats_file), "min_subscribers": 2})
+    info = {"scenario": scen.name, "mode": mode, "rate_hz": c.rate_hz, "law": c.law,
+            "discretization": c.discretization, "duration": scen.duration,
+            "expected_samples": nsteps, "log_every": log_every, "ros_domain_id": dom}
+    say = (lambda *a: None) if quiet else (lambda m: print(f"run: {m}", file=sys.stderr))
+    say(f"{scen.name}, law {c.law}, {c.discretization} at {c.rate_hz:g} Hz, {scen.duration:g} s, "
+        f"{mode}; ROS_DOMAIN_ID={dom}")
+
+    def on_signal(signum, frame):
+        _Interrupted.flag = True
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    _Interrupted.flag = False
+    logger = Logger(dom)
+    procs = {}
+    t_start = time.monotonic()
+    error = ""
+    try:
+        def start(name, pkg, exe):
+            cmd = node_command(root, pkg, exe, from_source) + ["--ros-args", "--params-file",
+                                                               str(params)]
+            fh = open(out / f"{name}.log", "w")
+            procs[name] = (subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
+                                            cwd=os.getcwd(), start_new_session=True), fh)
+            return procs[name][0]
+        # The controller first, and the plant only when the logger has discovered the
+        # controller's publishers (the plant itself waits for the logger on its own topics:
+        # min_subscribers = 2), so the logger gets every message from the first one on.
+        ctrl = start("controller", "flexarm_controller", "controller_node")
+        while not logger.matched(("effort_command", "desired_state")):
+            logger.spin(0.05)
+            if ctrl.poll() is not None:
+                error = f"controller exited at start-up (code {ctrl.returncode})"
+                break
+            if _Interrupted.flag or time.monotonic() - t_start > timeout:
+                error = "interrupted" if _Interrupted.flag else \
+                    f"the controller's topics not discovered within {timeout:g} s"
+                break
+        if error:
+            raise _StartError(error)
+        plant = start("plant", "flexarm_plant", "plant_node")
+        while plant.poll() is None:
+            logger.spin(0.05)
+            if ctrl.poll() is not None:
+                error = f"controller exited early (code {ctrl.returncode})"
+                break
+            if _Interrupted.flag:
+                error = "interrupted"
+                break
+            if time.monotonic() - t_start > timeout:
+                error = f"timeout after {timeout:g} s"
+                break
+        # let the logger drain what the plant and the controller published
+        drain_end = time.monotonic() + 30.0
+        while time.monotonic() < drain_end and not _Interrupted.flag:
+            if mode == "lockstep" and logger.complete(nsteps):
+                break
+            if time.monotonic() - logger.last_message > (2.0 if mode == "lockstep" else 0.5):
+                break
+            logger.spin(0.05)
+    except _StartError:
+        pass
+    finally:
+        codes = {}
+        for name in ("plant", "controller"):
+            if name in procs:
+                proc, fh = procs[name]
+                codes[name] = stop_process(proc, name)
+                fh.close()
+        logger.spin(0.0)
+        counts = logger.counts()
+        records = list(logger.records())
+        logger.close()
+        lock.release()
+        for s, h in old.items():
+            signal.signal(s, h)
+    wall = time.monotonic() - t_start
+    info.update(exit_codes=codes, messages=counts, wall_time_s=wall)
+    if not error:
+        if codes.get("plant") != 0:
+            error = f"plant exited with code {codes.get('plant')}"
+        elif codes.get("controller") not in (0, None):
+            error = f"controller exited with code {codes.get('controller')}"
+    try:
+        info["plant_stats"] = json.loads(stats_file.read_text())
+    except (OSError, ValueError):
+        info["plant_stats"] = {}
+    if info["plant_stats"].get("error"):
+        error = error or info["plant_stats"]["error"]
+    log, rep = runlog.rows_from_messages(records, period, log_every,
+                                         origin_ns=0 if mode == "lockstep" else None)
+    info["rows"] = rep
+    expected_rows = (nsteps - 1) // log_every + 1
+    info["expected_rows"] = expected_rows
+    if mode == "lockstep" and not error and len(log) != expected_rows:
+        error = f"{len(log)} rows, expected {expected_rows} (incomplete: {rep['incomplete']})"
+    info["error"] = error
+    if len(log):
+        runfiles.write_run(out, scen, log, error=error)
+    else:
+        runfiles.write_csv(out / "run.csv", log)
+    (out / "run_info.json").write_text(json.dumps(info, indent=1, default=str))
+    if error:
+        say(f"ERROR: {error}")
+        for name in ("plant", "controller"):
+            t = _tail(out / f"{name}.log")
+            if t:
+                print(f"--- {name}.log (last lines) ---\n{t}", file=sys.stderr)
+    else:
+        ps = info["plant_stats"]
+        extra = ""
+        if mode == "lockstep" and ps.get("steps_per_s"):
+            extra = f", {ps['steps_per_s']:.0f} steps/s"
+        elif mode == "realtime" and ps.get("latency_ms"):
+            extra = (f", latency p50 {ps['latency_ms']['p50']:.3f} ms, p99 "
+                     f"{ps['latency_ms']['p99']:.3f} ms, missed {ps['missed_fraction']:.2e}")
+        say(f"{len(log)} rows in {wall:.1f} s wall{extra}; wrote {out}/run.csv, summary.json, "
+            "run_info.json")
+    return info
+
+
+def main(argv=None) -> int:
+    from .cli_simulate import resolve, scenario_arguments
+    p = argparse.ArgumentParser(
+        prog="scripts/run",
+        description="Run a flexarm scenario through the ROS 2 nodes (plant and controller as "
+                    "separate processes) and write run.csv like scripts/simulate.")
+    scenario_arguments(p)
+    p.add_argument("--mode", choices=contract.MODES, default="lockstep",
+                   help="lockstep: deterministic, equals scripts/simulate; realtime: wall clock")
+    p.add_argument("--domain-id", type=int, metavar="N",
+                   help=f"ROS_DOMAIN_ID (default: a free one in {DOMAIN_RANGE.start}.."
+                        f"{DOMAIN_RANGE.stop - 1})")
+    p.add_argument("--timeout", type=float, metavar="S", help="give up after S seconds wall")
+    p.add_argument("--from-source", action="store_true",
+                   help="start the nodes from the source tree (python -m) instead of the "
+                        "colcon install space")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        scen, every = resolve(args)
+    except ParameterError as exc:
+        print(f"run: {exc}", file=sys.stderr)
+        return 2
+    if args.domain_id is not None and not 0 <= args.domain_id <= 232:
+        print(f"run: --domain-id {args.domain_id}: must be in 0..232", file=sys.stderr)
+        return 2
+    info = run(scen, args.mode, Path(args.out), every, args.domain_id, args.timeout,
+               args.from_source, args.quiet)
+    if info["error"] == "interrupted":
+        return 130
+    return 1 if info["error"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,615 @@
+"""MCAP recording library laid out like rosbag2's MCAP storage (ROS 2 Jazzy).
+
+Files written by :class:`BagWriter` open with ``ros2 bag play``/``ros2 bag info``,
+Foxglove and ``rosbags``:
+
+* header profile ``ros2``;
+* one schema per message type: name ``pkg/msg/Type``, encoding ``ros2msg``, data the
+  full definition text with every nested dependency (see :func:`message_definition`);
+* one channel per topic: message encoding ``cdr``, metadata ``offered_qos_profiles``
+  (rosbag2's YAML, see :func:`qos_yaml`) and ``topic_type_hash`` (RIHS01);
+* messages carry the CDR bytes unchanged, log time = receive time, publish time =
+  source time;
+* chunked, chunk-compressed data section with message indexes, a ``rosbag2`` metadata
+  record (``serialized_metadata`` + ``ROS_DISTRO``), statistics and summary.
+
+Crash safety: the open chunk is finished and handed to the OS whenever it holds
+``chunk_size`` bytes or its first message was written ``chunk_interval`` seconds ago
+(checked on every write and by :meth:`BagWriter.flush_if_due`).  After ``kill -9``
+every finished chunk is on disk; :func:`recover` rewrites such a file into a complete
+one.
+
+:func:`serialize_exact` produces the CDR bytes a raw subscriber receives for a
+message; ``rclpy.serialization.serialize_message`` can not be used for that (its
+buffer has uninitialized alignment padding and may be over-long).
+"""
+
+import functools
+import importlib
+import importlib.util
+import json
+import os
+import struct
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional, Union
+
+import yaml
+from mcap.records import Channel, Header, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from rosidl_parser import definition as idl
+
+__all__ = [
+    'BagWriter',
+    'message_definition',
+    'qos_yaml',
+    'recover',
+    'serialize_exact',
+    'type_hash',
+]
+
+ROS_DISTRO = 'jazzy'
+LIBRARY = 'flexarm mcap_io'
+ROSBAG2_METADATA_VERSION = 9
+
+_NS_PER_S = 1_000_000_000
+# Message record: opcode u8 + length u64 + channel u16 + sequence u32 + 2 x time u64.
+_MESSAGE_RECORD_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
+_DEFINITION_SEPARATOR = '=' * 80 + '\n'
+_PRIMITIVE_MSG_TYPES = frozenset((
+    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
+    'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring'))
+
+
+# --------------------------------------------------------------------------------------
+# Message definitions
+
+def _split_type_name(type_name: str):
+    """Split ``pkg/msg/Type`` or ``pkg/Type`` into ``(pkg, subfolder, Type)``."""
+    parts = type_name.split('/')
+    if len(parts) == 2:
+        return parts[0], 'msg', parts[1]
+    if len(parts) == 3:
+        return parts[0], parts[1], parts[2]
+    raise ValueError(f'invalid ROS type name {type_name!r} (expected pkg/msg/Type)')
+
+
+def _prefix_candidates(package: str) -> Iterator[Path]:
+    """Install prefixes that may hold ``share/<package>``, most specific first."""
+    for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+        if prefix:
+            yield Path(prefix)
+    # Python package location: <prefix>/lib/pythonX.Y/site-packages/<package>/.
+    spec = importlib.util.find_spec(package)
+    if spec is not None and spec.origin:
+        yield from Path(spec.origin).resolve().parents
+    for prefix in (os.environ.get('VIRTUAL_ENV'), sys.prefix):
+        if prefix:
+            yield Path(prefix)
+
+
+@functools.lru_cache(maxsize=None)
+def _share_directory(package: str) -> Path:
+    """Locate the installed ``share/<package>`` directory.
+
+    Uses ``AMENT_PREFIX_PATH`` when set (sourced ROS install), else the prefix of the
+    package's Python module, ``$VIRTUAL_ENV`` and ``sys.prefix`` (pip-installed ROS).
+    """
+    for prefix in _prefix_candidates(package):
+        share = prefix / 'share' / package
+        if (share / 'package.xml').is_file():
+            return share
+    raise LookupError(f'share directory of ROS package {package!r} not found')
+
+
+def _definition_dependencies(text: str, package: str) -> List[str]:
+    """Return the sorted non-primitive field types (``pkg/Type``) used in a .msg text."""
+    dependencies = set()
+    for line in text.splitlines():
+        tokens = line.split('#', 1)[0].split()
+        if len(tokens) < 2:
+            continue
+        field_type = tokens[0].split('[', 1)[0].split('<', 1)[0]
+        if field_type in _PRIMITIVE_MSG_TYPES:
+            continue
+        if '/' not in field_type:
+            field_type = f'{package}/{field_type}'
+        dependencies.add(field_type)
+    return sorted(dependencies)
+
+
+@functools.lru_cache(maxsize=None)
+def _msg_file_text(type_name: str) -> str:
+    package, subfolder, name = _split_type_name(type_name)
+    return (_share_directory(package) / subfolder / f'{name}.msg').read_text(encoding='utf-8')
+
+
+@functools.lru_cache(maxsize=None)
+def message_definition(type_name: str) -> str:
+    """Return the ``ros2msg`` schema text of a message type, as rosbag2 writes it.
+
+    The text of ``share/<pkg>/msg/<Type>.msg`` is followed by each transitive
+    dependency exactly once (depth first, dependencies of one file in sorted order),
+    each introduced by a line of 80 ``=`` and a ``MSG: pkg/Type`` line.
+
+    :param type_name: e.g. ``'sensor_msgs/msg/JointState'``.
+    :raises LookupError: if the package is not installed.
+    :raises FileNotFoundError: if the package has no such ``.msg`` file.
+    """
+    seen = set()
+
+    def expand(name: str) -> str:
+        package = _split_type_name(name)[0]
+        text = _msg_file_text(name)
+        parts = [text]
+        for dependency in _definition_dependencies(text, package):
+            if dependency not in seen:
+                seen.add(dependency)
+                parts.append(f'\n{_DEFINITION_SEPARATOR}MSG: {dependency}\n')
+                parts.append(expand(dependency))
+        return ''.join(parts)
+
+    return expand(type_name)
+
+
+@functools.lru_cache(maxsize=None)
+def type_hash(type_name: str) -> str:
+    """Return the RIHS01 type description hash of a message type ('' if unavailable).
+
+    Read from the ``share/<pkg>/msg/<Type>.json`` generated by
+    rosidl_generator_type_description.
+    """
+    package, subfolder, name = _split_type_name(type_name)
+    full_name = f'{package}/{subfolder}/{name}'
+    try:
+        path = _share_directory(package) / subfolder / f'{name}.json'
+        description = json.loads(path.read_text(encoding='utf-8'))
+    except (LookupError, OSError, ValueError):
+        return ''
+    for entry in description.get('type_hashes', ()):
+        if entry.get('type_name') == full_name:
+            return entry.get('hash_string', '')
+    return ''
+
+
+# --------------------------------------------------------------------------------------
+# QoS
+
+def _duration_dict(duration) -> Dict[str, int]:
+    sec, nsec = divmod(duration.nanoseconds, _NS_PER_S)
+    return {'sec': sec, 'nsec': nsec}
+
+
+def _qos_dict(profile) -> dict:
+    return {
+        'history': profile.history.short_key,
+        'depth': profile.depth,
+        'reliability': profile.reliability.short_key,
+        'durability': profile.durability.short_key,
+        'deadline': _duration_dict(profile.deadline),
+        'lifespan': _duration_dict(profile.lifespan),
+        'liveliness': profile.liveliness.short_key,
+        'liveliness_lease_duration': _duration_dict(profile.liveliness_lease_duration),
+        'avoid_ros_namespace_conventions': bool(profile.avoid_ros_namespace_conventions),
+    }
+
+
+def _default_qos():
+    from rclpy.qos import (QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile,
+                           QoSReliabilityPolicy)
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=QoSReliabilityPolicy.RELIABLE,
+                      durability=QoSDurabilityPolicy.VOLATILE)
+
+
+def _qos_dicts(profiles) -> List[dict]:
+    if profiles is None:
+        profiles = [_default_qos()]
+    elif not isinstance(profiles, (list, tuple)):
+        profiles = [profiles]
+    return [_qos_dict(profile) for profile in profiles]
+
+
+def _dump_yaml(data) -> str:
+    return yaml.safe_dump(data, default_flow_style=False, sort_keys=False)
+
+
+def qos_yaml(profile=None) -> str:
+    """Return rosbag2's (Jazzy, metadata version 9) ``offered_qos_profiles`` YAML.
+
+    :param profile: an ``rclpy.qos.QoSProfile``, a sequence of them (one per offering
+        publisher), or ``None`` for the default reliable / keep-last(10) / volatile.
+    :return: a YAML sequence with history, depth, reliability, durability, deadline,
+        lifespan, liveliness, liveliness_lease_duration ({sec, nsec}) and
+        avoid_ros_namespace_conventions per profile.
+    """
+    return _dump_yaml(_qos_dicts(profile))
+
+
+# --------------------------------------------------------------------------------------
+# Exact CDR serialization
+
+# Fast CDR sizes (= alignments) of rosidl basic types.
+_BASIC_SIZES = {
+    'boolean': 1, 'octet': 1, 'char': 1, 'int8': 1, 'uint8': 1,
+    'int16': 2, 'uint16': 2, 'int32': 4, 'uint32': 4, 'float': 4,
+    'int64': 8, 'uint64': 8, 'double': 8,
+}
+
+
+@functools.lru_cache(maxsize=None)
+def _message_class(namespaces: tuple, name: str):
+    return getattr(importlib.import_module('.'.join(namespaces)), name)
+
+
+class _CdrFixer:
+    """Walk a CDR buffer along the message type, zeroing alignment padding.
+
+    Lengths and counts are read from the buffer itself; only the type layout comes
+    from the generated class' ``SLOT_TYPES``.  Offsets are absolute; alignment is
+    relative to the end of the 4-byte encapsulation header.
+    """
+
+    def __init__(self, buffer: bytearray):
+        self.buffer = buffer
+        self.uint32 = struct.Struct('<I' if buffer[1] & 1 else '>I').unpack_from
+        self.position = 4
+
+    def align(self, size: int) -> None:
+        start = self.position
+        end = 4 + -(-(start - 4) // size) * size
+        self.buffer[start:end] = bytes(end - start)
+        self.position = end
+
+    def count(self) -> int:
+        self.align(4)
+        (value,) = self.uint32(self.buffer, self.position)
+        self.position += 4
+        return value
+
+    def message(self, msg_class) -> None:
+        slot_types = msg_class.SLOT_TYPES
+        if not slot_types:
+            # An empty message is serialized as one uint8 placeholder member.
+            self.position += 1
+        for slot_type in slot_types:
+            self.field(slot_type)
+
+    def field(self, slot_type) -> None:
+        if isinstance(slot_type, idl.Array):
+            self.elements(slot_type.value_type, slot_type.size)
+        elif isinstance(slot_type, idl.AbstractSequence):
+            self.elements(slot_type.value_type, self.count())
+        else:
+            self.elements(slot_type, 1)
+
+    def elements(self, value_type, count: int) -> None:
+        if count == 0:
+            return
+        if isinstance(value_type, idl.BasicType):
+            size = _BASIC_SIZES.get(value_type.typename)
+            if size is None:
+                raise NotImplementedError(f'CDR type {value_type.typename!r} not supported')
+            self.align(size)
+            self.position += size * count
+        elif isinstance(value_type, idl.AbstractString):
+            for _ in range(count):
+                length = self.count()
+                self.position += length
+        elif isinstance(value_type, idl.NamespacedType):
+            msg_class = _message_class(tuple(value_type.namespaces), value_type.name)
+            for _ in range(count):
+                self.message(msg_class)
+        else:
+            raise NotImplementedError(f'CDR type {value_type!r} not supported')
+
+
+def serialize_exact(msg) -> bytes:
+    """Serialize an rclpy message to exactly the CDR bytes a raw subscriber receives.
+
+    ``rclpy.serialization.serialize_message`` (rmw_fastrtps) returns a buffer sized by
+    the typesupport's *estimated* serialized size and never writes alignment padding,
+    so its result has uninitialized padding bytes and, when the estimate is too large
+    (e.g. empty ``float64[]`` sequences as in a JointState without velocity/effort), a
+    tail of garbage bytes.  This function walks the serialized data along the
+    message's type layout, zeroes the padding and cuts the buffer at the true end.
+    ``wstring``/``wchar``/``long double`` fields are not supported.
+    """
+    from rclpy.serialization import serialize_message
+    buffer = bytearray(serialize_message(msg))
+    fixer = _CdrFixer(buffer)
+    fixer.message(type(msg))
+    return bytes(buffer[:fixer.position])
+
+
+# --------------------------------------------------------------------------------------
+# Writer
+
+_COMPRESSION = {
+    'zstd': CompressionType.ZSTD,
+    'lz4': CompressionType.LZ4,
+    'none': CompressionType.NONE,
+}
+
+
+@dataclass
+class _Topic:
+    channel_id: int
+    type_name: str
+    qos: List[dict]
+    type_hash: str
+    count: int = 0
+
+
+class BagWriter:
+    """Write one rosbag2-compatible ``.mcap`` file from raw CDR messages.
+
+    :param path: output file (``.mcap``); parent directory must exist.
+    :param chunk_size: a chunk is finished once its messages reach this many bytes.
+    :param compression: ``'zstd'`` (default), ``'lz4'`` or ``'none'`` chunk compression.
+    :param chunk_interval: seconds; a chunk is also finished once its first message is
+        this old (wall clock), so a ``kill -9`` loses at most the messages written in
+        the last ``chunk_interval`` seconds (plus the period at which
+        :meth:`flush_if_due` is called when no messages arrive) and at most
+        ``chunk_size`` bytes of them.
+
+    Not thread-safe: call all methods from one thread.
+    """
+
+    def __init__(self, path: Union[str, os.PathLike], chunk_size: int = 1 << 20,
+                 compression: str = 'zstd', chunk_interval: float = 1.0):
+        if compression not in _COMPRESSION:
+            raise ValueError(f'compression must be one of {sorted(_COMPRESSION)}')
+        if chunk_size <= 0 or chunk_interval <= 0:
+            raise ValueError('chunk_size and chunk_interval must be positive')
+        self.path = Path(path)
+        self.chunk_size = chunk_size
+        self.chunk_interval = chunk_interval
+        self._interval_ns = int(chunk_interval * _NS_PER_S)
+        self._stream = open(self.path, 'wb')
+        # Chunks are finished by this class (size/age bounds + stream flush), never by
+        # mcap's own size check, so that every finished chunk reaches the OS at once.
+        self._writer = Writer(self._stream, chunk_size=1 << 62,
+                              compression=_COMPRESSION[compression])
+        self._writer.start(profile='ros2', library=LIBRARY)
+        self._topics: Dict[str, _Topic] = {}
+        self._schemas: Dict[str, int] = {}
+        self._pending_bytes = 0
+        self._pending_since = 0
+        self._start_ns: Optional[int] = None
+        self._end_ns = 0
+        self._closed = False
+
+    def __enter__(self) -> 'BagWriter':
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    @property
+    def counts(self) -> Dict[str, int]:
+        """Messages written so far, per topic."""
+        return {name: topic.count for name, topic in self._topics.items()}
+
+    def add_topic(self, name: str, type_name: str, qos_profile=None, *,
+                  definition: Optional[str] = None,
+                  topic_type_hash: Optional[str] = None) -> int:
+        """Register a topic (MCAP schema + channel) and return its channel id.
+
+        :param name: topic name, e.g. ``'/joint_states'``.
+        :param type_name: ``pkg/msg/Type``.
+        :param qos_profile: offered QoS: ``rclpy.qos.QoSProfile``, a sequence of them,
+            ``None`` (default reliable/keep-last/volatile) or an already serialized
+            ``offered_qos_profiles`` YAML string.
+        :param definition: schema text; default :func:`message_definition`.
+        :param topic_type_hash: RIHS01 hash; default :func:`type_hash`.
+        """
+        if name in self._topics:
+            raise ValueError(f'topic {name!r} already added')
+        if isinstance(qos_profile, str):
+            qos_text = qos_profile
+            qos = yaml.safe_load(qos_text) or []
+        else:
+            qos = _qos_dicts(qos_profile)
+            qos_text = _dump_yaml(qos)
+        if topic_type_hash is None:
+            topic_type_hash = type_hash(type_name)
+        schema_id = self._schemas.get(type_name)
+        if schema_id is None:
+            text = message_definition(type_name) if definition is None else definition
+            schema_id = self._writer.register_schema(
+                name=type_name, encoding='ros2msg', data=text.encode('utf-8'))
+            self._schemas[type_name] = schema_id
+        channel_id = self._writer.register_channel(
+            topic=name, message_encoding='cdr', schema_id=schema_id,
+            metadata={'offered_qos_profiles': qos_text, 'topic_type_hash': topic_type_hash})
+        self._topics[name] = _Topic(channel_id, type_name, qos, topic_type_hash)
+        return channel_id
+
+    def write(self, topic: str, cdr_bytes: bytes, log_time_ns: int,
+              publish_time_ns: int) -> None:
+        """Append one serialized message of a registered topic.
+
+        :param cdr_bytes: CDR data exactly as received (encapsulation header included).
+        :param log_time_ns: receive time, ns since the Unix epoch.
+        :param publish_time_ns: source time (header stamp), ns.
+        """
+        entry = self._topics[topic]
+        now = time.monotonic_ns()
+        if not self._pending_bytes:
+            self._pending_since = now
+        self._writer.add_message(entry.channel_id, log_time_ns, cdr_bytes, publish_time_ns)
+        entry.count += 1
+        if self._start_ns is None or log_time_ns < self._start_ns:
+            self._start_ns = log_time_ns
+        if log_time_ns > self._end_ns:
+            self._end_ns = log_time_ns
+        self._pending_bytes += len(cdr_bytes) + _MESSAGE_RECORD_OVERHEAD
+        if (self._pending_bytes >= self.chunk_size
+                or now - self._pending_since >= self._interval_ns):
+            self.flush()
+
+    def add_metadata(self, name: str, data: Dict[str, str]) -> None:
+        """Write an MCAP metadata record (the ``rosbag2`` record is written by close())."""
+        self._writer.add_metadata(name, data)
+
+    def flush_if_due(self) -> bool:
+        """Finish the open chunk if it is older than ``chunk_interval``; True if done.
+
+        Call periodically (e.g. from a timer) so that the age bound also holds when no
+        further messages arrive.
+        """
+        if self._pending_bytes and (
+                time.monotonic_ns() - self._pending_since >= self._interval_ns):
+            self.flush()
+            return True
+        return False
+
+    def flush(self) -> None:
+        """Finish the open chunk (if any) and hand everything to the OS."""
+        self._writer.flush()
+        self._pending_bytes = 0
+
+    def close(self) -> None:
+        """Write the rosbag2 metadata record, summary, statistics and indexes; close.
+
+        Idempotent.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        self.flush()
+        self._writer.add_metadata('rosbag2', {
+            'serialized_metadata': self._rosbag2_metadata(),
+            'ROS_DISTRO': ROS_DISTRO,
+        })
+        self._writer.finish()
+        self._stream.close()
+
+    def _rosbag2_metadata(self) -> str:
+        """rosbag2 ``BagMetadata`` (version 9) as YAML, like rosbag2 writes it."""
+        start = self._start_ns or 0
+        duration = self._end_ns - start if self._start_ns is not None else 0
+        total = sum(topic.count for topic in self._topics.values())
+        file_name = self.path.name
+        return _dump_yaml({
+            'version': ROSBAG2_METADATA_VERSION,
+            'storage_identifier': 'mcap',
+            'duration': {'nanoseconds': duration},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': total,
+            'topics_with_message_count': [
+                {
+                    'topic_metadata': {
+                        'name': name,
+                        'type': topic.type_name,
+                        'serialization_format': 'cdr',
+                        'offered_qos_profiles': topic.qos,
+                        'type_description_hash': topic.type_hash,
+                    },
+                    'message_count': topic.count,
+                }
+                for name, topic in self._topics.items()
+            ],
+            'compression_format': '',
+            'compression_mode': '',
+            'relative_file_paths': [file_name],
+            'files': [{
+                'path': file_name,
+                'starting_time': {'nanoseconds_since_epoch': start},
+                'duration': {'nanoseconds': duration},
+                'message_count': total,
+            }],
+            'custom_data': {},
+            'ros_distro': ROS_DISTRO,
+        })
+
+
+# --------------------------------------------------------------------------------------
+# Recovery
+
+def _intact_records(stream) -> Iterator[object]:
+    """Yield the records of an MCAP stream up to the first damaged one.
+
+    Chunks are decompressed and CRC-checked as a whole, so a chunk cut by a crash
+    yields nothing.
+    """
+    records = StreamReader(stream, validate_crcs=True).records
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except Exception:  # noqa: BLE001 - any parse failure marks the damaged tail
+            return
+        yield record
+
+
+def recover(src: Union[str, os.PathLike], dst: Union[str, os.PathLike],
+            compression: str = 'zstd') -> int:
+    """Rewrite a possibly truncated MCAP file (e.g. after ``kill -9``) completely.
+
+    Every message of every intact chunk of ``src`` is copied with its times to a new
+    indexed file ``dst`` with summary, statistics and a regenerated ``rosbag2``
+    metadata record; schemas and channel metadata (QoS, type hash) are kept as
+    recorded.  Works on complete files too.
+
+    :return: the number of messages recovered.
+    """
+    if Path(src).resolve() == Path(dst).resolve():
+        raise ValueError('recover() needs a destination different from the source')
+    schemas: Dict[int, Schema] = {}
+    channels: Dict[int, Channel] = {}
+    topics: Dict[int, str] = {}
+    recovered = 0
+    with open(src, 'rb') as stream, BagWriter(dst, compression=compression) as writer:
+        for record in _intact_records(stream):
+            if isinstance(record, Schema):
+                schemas.setdefault(record.id, record)
+            elif isinstance(record, Channel):
+                channels.setdefault(record.id, record)
+            elif isinstance(record, Message):
+                topic = topics.get(record.channel_id)
+                if topic is None:
+                    topic = _recover_topic(writer, channels[record.channel_id], schemas)
+                    topics[record.channel_id] = topic
+                writer.write(topic, record.data, record.log_time, record.publish_time)
+                recovered += 1
+            elif isinstance(record, Metadata) and record.name != 'rosbag2':
+                writer.add_metadata(record.name, record.metadata)
+            elif isinstance(record, Header) and record.profile != 'ros2':
+                raise ValueError(f'{src}: MCAP profile {record.profile!r}, expected ros2')
+    return recovered
+
+
+def _recover_topic(writer: BagWriter, channel: Channel, schemas: Dict[int, Schema]) -> str:
+    schema = schemas[channel.schema_id]
+    writer.add_topic(
+        channel.topic, schema.name,
+        channel.metadata.get('offered_qos_profiles', ''),
+        definition=schema.data.decode('utf-8'),
+        topic_type_hash=channel.metadata.get('topic_type_hash', ''))
+    return channel.topic
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Command line: ``python -m flexarm_tools.mcap_io recover SRC DST``."""
+    import argparse
+    parser = argparse.ArgumentParser(prog='python -m flexarm_tools.mcap_io',
+                                     description='MCAP file tools.')
+    commands = parser.add_subparsers(dest='command', required=True)
+    repair = commands.add_parser(
+        'recover', help='rewrite a truncated recording (e.g. after kill -9) completely')
+    repair.add_argument('src', help='truncated .mcap file')
+    repair.add_argument('dst', help='complete .mcap file to write')
+    args = parser.parse_args(argv)
+    count = recover(args.src, args.dst)
+    print(f'{count} messages recovered from {args.src} into {args.dst}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""Row assembly of run.csv from messages (flexarm_tools.runlog), without ROS."""
+from __future__ import annotations
+
+import numpy as np
+
+from flexarm_msgs_cfg import cdr
+from flexarm_msgs_cfg.robot import COORD_NAMES, JOINT_NAMES, MODE_NAMES
+from flexarm_tools import runlog
+from flexarm_tools.simulation import COL, NCOL
+
+E = np.empty(0)
+P = 1_000_000  # 1 kHz
+
+
+def _records(k, scale=1.0):
+    s = k * P
+    x = (np.arange(12) + 100 * k) * scale
+    return [
+        runlog.Record("joint_states", s, JOINT_NAMES, x[0:2], x[6:8], np.array([7.0, 8.0])),
+        runlog.Record("/flexarm/elastic_states", s, MODE_NAMES, x[2:6], x[8:12], E),
+        runlog.Record("desired_state", s, COORD_NAMES, x[:6] + 0.5, x[6:] + 0.25, E),
+        runlog.Record("/flexarm/effort_command", s, JOINT_NAMES, E, E, np.array([k, -k], float)),
+    ]
+
+
+def test_rows_columns_and_order():
+    recs = [r for k in (2, 0, 1) for r in _records(k)]        # out of order
+    log, rep = runlog.rows_from_messages(recs, P)
+    assert log.shape == (3, NCOL) and rep["rows"] == 3
+    np.testing.assert_array_equal(log[:, 0], [0.0, 1e-3, 2e-3])
+    r = log[1]
+    np.testing.assert_array_equal(r[COL["theta1"]:COL["theta2"] + 1], [100.0, 101.0])
+    np.testing.assert_array_equal(r[COL["delta11"]:COL["delta22"] + 1], [102, 103, 104, 105])
+    np.testing.assert_array_equal(r[COL["dtheta1"]:COL["ddelta22"] + 1], np.arange(106, 112))
+    np.testing.assert_array_equal(r[COL["theta_d1"]:COL["delta_d22"] + 1], np.arange(100, 106) + .5)
+    np.testing.assert_array_equal(r[COL["tau1"]:COL["tau2"] + 1], [1.0, -1.0])
+    np.testing.assert_array_equal(r[COL["dtheta_d1"]:], np.arange(106, 112) + 0.25)
+
+
+def test_duplicates_conflicts_incomplete_and_thinning():
+    recs = [r for k in range(10) for r in _records(k)]
+    recs += _records(3)                                       # re-published: duplicates
+    recs += [_records(4, scale=2.0)[0]]                       # same stamp, other values
+    recs = [r for r in recs if not (r.topic == "desired_state" and r.stamp_ns == 7 * P)]
+    log, rep = runlog.rows_from_messages(recs, P)
+    assert rep["rows"] == 9 and rep["incomplete"]["desired_state"] == 1
+    assert rep["duplicates"]["joint_states"] == 1 and rep["conflicts"]["joint_states"] == 1
+    assert log[4, COL["theta1"]] == 400.0                     # the first one kept
+    assert runlog.gaps(log, 1e-3) == 1
+    log3, _ = runlog.rows_from_messages(recs, P, log_every=3)
+    np.testing.assert_array_equal(np.round(log3[:, 0] / 1e-3), [0, 3, 6, 9])
+
+
+def test_origin_and_names_in_other_order():
+    t0 = 1_700_000_000_123_456_789
+    recs = []
+    for k in range(3):
+        for r in _records(k):
+            recs.append(r._replace(stamp_ns=r.stamp_ns + t0))
+    j = recs[0]
+    recs[0] = j._replace(names=("joint2", "joint1"), position=j.position[::-1],
+                         velocity=j.velocity[::-1], effort=j.effort[::-1])
+    log, rep = runlog.rows_from_messages(recs, P, origin_ns=None)
+    assert rep["origin_ns"] == t0
+    np.testing.assert_array_equal(log[:, 0], [0.0, 1e-3, 2e-3])
+    assert log[0, COL["theta1"]] == 0.0 and log[0, COL["theta2"]] == 1.0
+
+
+def test_record_from_cdr_roundtrip():
+    codec = cdr.JointStateCodec(COORD_NAMES, ("position", "velocity"))
+    b = codec.encode(5 * P, position=np.arange(6.0), velocity=np.arange(6.0) + 10)
+    rec = runlog.record_from_cdr("/flexarm/desired_state", b)
+    assert rec.stamp_ns == 5 * P and rec.names == COORD_NAMES
+    np.testing.assert_array_equal(rec.velocity, np.arange(6.0) + 10)
