@@ -1,0 +1,109 @@
+"""When the controller may command, and when it must stop (ROS-free; the node wraps it).
+
+Faults and what they do (docs/nodes.md, "Safety"):
+
+| fault | detected when | effect |
+|---|---|---|
+| ``stale`` | no state for ``stale_periods`` sample periods | stop, resume by itself |
+| ``nonfinite`` | a NaN/inf in q or q' | stop, resume by itself |
+| ``stamp_backwards`` | a state stamp older than the last one | stop, resume by itself |
+| ``overspeed`` | ``|q'| > v_max`` (the v_m of Satz 3.1) | stop, latched |
+| ``deflection`` | ``max |delta| > delta_bound`` (Eigenschaft 2.1) | stop, latched |
+
+A *stop* publishes zero torque once and then no command at all (so a driver's command timeout
+keeps the arm unpowered, and ros2_control's effort controller, which holds the last command, holds
+zero). A self-resetting stop resumes after ``resume_samples`` consecutive valid states; a latched
+one only after `reset` (deactivate/activate). On resuming, delta_d and delta_d' restart from the
+measured delta, delta' (zero elastic error, so no torque step from the elastic rows; the report's
+delta_d(0) = 0 only fits an arm at rest), the (3.56) clock restarts, theta_d(t) continues.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+SELF_RESETTING = ("stale", "nonfinite", "stamp_backwards")
+LATCHED = ("overspeed", "deflection")
+
+
+@dataclass
+class StateSupervisor:
+    period_ns: int
+    stale_periods: int = 20
+    v_max: float = 10.0            # the v_m of Satz 3.1, |q'| in mixed units (rad/s, m/s)
+    delta_bound: float = 0.2       # m, Eigenschaft 2.1
+    resume_samples: int = 10
+    active: bool = True            # commanding (False after a stop or while deactivated)
+    fault: str = ""                # the reason of the current stop
+    latched: bool = False
+    counts: dict = field(default_factory=lambda: dict.fromkeys(SELF_RESETTING + LATCHED, 0))
+    stops: int = 0
+    resumes: int = 0
+    _last_stamp: int = -1
+    _last_valid_ns: int = -1       # receiver clock of the last valid state
+    _good_run: int = 0
+    _started: bool = False         # a first valid state has been seen
+
+    def _stop(self, reason: str) -> str:
+        self.counts[reason] += 1
+        if self.active:
+            self.active = False
+            self.stops += 1
+            self.fault = reason
+            self.latched = reason in LATCHED
+            self._good_run = 0
+            return "stop"
+        if reason in LATCHED and not self.latched:
+            self.latched, self.fault = True, reason
+        self._good_run = 0
+        return "hold"
+
+    def observe(self, stamp_ns: int, q, qd, now_ns: int) -> str:
+        """Classify a state: "command" (compute and send), "stop" (send zero once, then
+        silence), "resume" (re-initialize, then command), "hold" (send nothing), "duplicate"."""
+        if stamp_ns == self._last_stamp:
+            return "duplicate"
+        if not all(math.isfinite(v) for v in q) or not all(math.isfinite(v) for v in qd):
+            return self._stop("nonfinite")
+        if stamp_ns < self._last_stamp:
+            return self._stop("stamp_backwards")
+        self._last_stamp = stamp_ns
+        if math.sqrt(sum(v * v for v in qd)) > self.v_max:
+            return self._stop("overspeed")
+        if max(abs(v) for v in q[2:]) > self.delta_bound:
+            return self._stop("deflection")
+        self._last_valid_ns = now_ns
+        if not self._started:
+            self._started = True
+            return "command" if self.active else "hold"
+        if self.active:
+            return "command"
+        if self.latched or self.fault == "inactive":
+            return "hold"
+        self._good_run += 1
+        if self._good_run >= self.resume_samples:
+            self.active, self.fault = True, ""
+            self.resumes += 1
+            return "resume"
+        return "hold"
+
+    def tick(self, now_ns: int) -> str:
+        """Between states: "stop" once when they have gone stale, else ""."""
+        if (self.active and self._started and
+                now_ns - self._last_valid_ns > self.stale_periods * self.period_ns):
+            return self._stop("stale")
+        return ""
+
+    def deactivate(self) -> None:
+        self.active, self.fault, self.latched = False, "inactive", False
+
+    def reset(self) -> None:
+        """Activate (again): clears a latched stop; the next valid state resumes."""
+        self.active, self.fault, self.latched = False, "", False
+        self._good_run = self.resume_samples - 1   # the next valid state resumes
+
+    def status(self) -> dict:
+        d = {f"fault_{k}": v for k, v in self.counts.items()}
+        d.update(commanding=self.active, fault=self.fault, latched=self.latched,
+                 stops=self.stops, resumes=self.resumes)
+        return d

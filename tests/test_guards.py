@@ -1,0 +1,121 @@
+"""The driver-side command guard and the controller's state supervisor (ROS-free cores)."""
+import math
+
+import pytest
+
+from flexarm_controller.supervisor import StateSupervisor
+from flexarm_plant.command_guard import CommandGuard
+
+MS = 1_000_000
+J = ("joint1", "joint2")
+
+
+def guard():
+    return CommandGuard(J, (20.0, 10.0), 10 * MS)
+
+
+def test_accepts_clamps_and_times_out():
+    g = guard()
+    assert g.torque(0) == ([0.0, 0.0], False)          # nothing yet: zero
+    assert g.offer(J, [5.0, -30.0], 0, 0)[0]
+    assert g.torque(1 * MS) == ([5.0, -10.0], True) and g.clamped == 1
+    assert g.torque(11 * MS) == ([0.0, 0.0], False) and g.timeouts == 1
+    assert g.torque(12 * MS)[1] is False and g.timeouts == 1   # one timeout, not one per call
+    assert g.offer(J, [1.0, 1.0], 12 * MS, 12 * MS)[0]
+    assert g.torque(13 * MS) == ([1.0, 1.0], True)
+
+
+@pytest.mark.parametrize("names, effort, reason", [
+    (J, [math.nan, 0.0], "nonfinite"), (J, [0.0, math.inf], "nonfinite"),
+    (J, [1.0], "length"), (J, [], "length"), (J, [1.0, 2.0, 3.0], "length"),
+    (("joint1", "elbow"), [1.0, 2.0], "names"), (("joint1",), [1.0], "names"),
+])
+def test_rejects_bad_commands_and_never_applies_them(names, effort, reason):
+    g = guard()
+    g.offer(J, [3.0, 4.0], 0, 0)
+    ok, why = g.offer(names, effort, 1 * MS, 1 * MS)
+    assert not ok and why.startswith(reason) and g.rejected[reason] == 1
+    assert g.torque(2 * MS) == ([3.0, 4.0], True)      # the last good command stays
+
+
+def test_stale_commands_are_rejected():
+    g = guard()
+    assert g.offer(J, [1.0, 1.0], 50 * MS, 50 * MS)[0]
+    assert not g.offer(J, [9.0, 9.0], 40 * MS, 51 * MS)[0]            # older than the last
+    assert not g.offer(J, [9.0, 9.0], 51 * MS, 80 * MS, state_stamp_ns=80 * MS)[0]   # too old
+    assert g.rejected["stale"] == 2 and g.torque(52 * MS)[0] == [1.0, 1.0]
+
+
+def test_names_in_another_order_are_mapped():
+    g = guard()
+    assert g.offer(("joint2", "joint1"), [2.0, 1.0], 0, 0)[0]
+    assert g.torque(0)[0] == [1.0, 2.0]
+    assert g.offer(None, [3.0, 4.0], 1, 1)[0]          # Float64MultiArray: joint order
+    assert g.torque(1)[0] == [3.0, 4.0]
+
+
+def test_guard_refuses_bad_configuration():
+    with pytest.raises(ValueError, match=r"effort_limit\[1\]"):
+        CommandGuard(J, (1.0, 0.0), MS)
+    with pytest.raises(ValueError, match="command_timeout"):
+        CommandGuard(J, (1.0, 1.0), 0)
+
+
+Q = [-1.5, 0.0, 0.01, 0.0, 0.0, 0.0]
+QD = [0.0] * 6
+
+
+def sup():
+    return StateSupervisor(period_ns=MS, stale_periods=5, v_max=3.0, delta_bound=0.2,
+                           resume_samples=3)
+
+
+def test_stale_states_stop_and_valid_ones_resume():
+    s = sup()
+    assert s.observe(0, Q, QD, 0) == "command"
+    assert s.tick(4 * MS) == ""
+    assert s.tick(6 * MS) == "stop" and s.fault == "stale" and not s.active
+    assert s.tick(7 * MS) == ""                        # stops once
+    assert [s.observe(k * MS, Q, QD, k * MS) for k in (7, 8, 9, 10)] == \
+        ["hold", "hold", "resume", "command"]
+    assert s.stops == 1 and s.resumes == 1
+
+
+@pytest.mark.parametrize("q, qd, reason", [
+    (Q[:2] + [math.nan, 0, 0, 0], QD, "nonfinite"),
+    (Q, [0, math.inf, 0, 0, 0, 0], "nonfinite"),
+])
+def test_nonfinite_state_stops(q, qd, reason):
+    s = sup()
+    s.observe(0, Q, QD, 0)
+    assert s.observe(MS, q, qd, MS) == "stop" and s.fault == reason and not s.latched
+
+
+def test_stamps_backwards_and_duplicates():
+    s = sup()
+    s.observe(5 * MS, Q, QD, 0)
+    assert s.observe(5 * MS, Q, QD, 0) == "duplicate"
+    assert s.observe(4 * MS, Q, QD, 0) == "stop" and s.fault == "stamp_backwards"
+
+
+@pytest.mark.parametrize("q, qd, reason", [
+    (Q, [3.5, 0, 0, 0, 0, 0], "overspeed"),
+    (Q[:2] + [0.25, 0, 0, 0], QD, "deflection"),
+])
+def test_latched_faults_need_a_reset(q, qd, reason):
+    s = sup()
+    s.observe(0, Q, QD, 0)
+    assert s.observe(MS, q, qd, MS) == "stop" and s.latched and s.fault == reason
+    assert all(s.observe(k * MS, Q, QD, k * MS) == "hold" for k in range(2, 20))
+    s.reset()
+    assert s.observe(20 * MS, Q, QD, 20 * MS) == "resume" and s.active
+
+
+def test_deactivate_holds_until_reset():
+    s = sup()
+    s.observe(0, Q, QD, 0)
+    s.deactivate()
+    assert all(s.observe(k * MS, Q, QD, k * MS) == "hold" for k in range(1, 10))
+    assert s.tick(100 * MS) == ""
+    s.reset()
+    assert s.observe(11 * MS, Q, QD, 11 * MS) == "resume"
