@@ -441,6 +441,25 @@ def test_recover_refuses_in_place(tmp_path):
 
 
 # ------------------------------------------------------------------------------ recorder
+def test_recorder_publish_time_from_cdr():
+    """The stamp is read from the raw CDR of stamped types only; 0 (lock-step t_0) is kept."""
+    import struct
+    from rcl_interfaces.msg import Log
+    from flexarm_tools.recorder_node import has_leading_stamp, message_class, stamp_ns
+    assert message_class("sensor_msgs/msg/JointState") is JointState
+    assert all(has_leading_stamp(t) for t in (JointState, DiagnosticArray, Clock, Log))
+    assert not any(has_leading_stamp(t) for t in (Float64MultiArray, MarkerArray))
+    fallback = 123
+    assert stamp_ns(serialize_exact(joint_state(1)), fallback) == 100 * 10**9 + 1_000_007
+    assert stamp_ns(serialize_exact(clock(2)), fallback) == 7 * 10**9 + 123
+    assert stamp_ns(serialize_exact(JointState()), fallback) == 0
+    negative = JointState()
+    negative.header.stamp.sec = -5
+    assert stamp_ns(serialize_exact(negative), fallback) == fallback
+    big_endian = b"\x00\x00\x00\x00" + struct.pack(">iI", 3, 4)
+    assert stamp_ns(big_endian, fallback) == 3 * 10**9 + 4
+
+
 PUBLISHER = r"""
 import sys, time
 import rclpy

@@ -1,6 +1,6 @@
 """MCAP recording library laid out like rosbag2's MCAP storage (ROS 2 Jazzy).
 
-Files written by :class:`BagWriter` open with ``ros2 bag play``/``ros2 bag info``,
+Files written by :class:`BagWriter` follow rosbag2's MCAP storage layout, for ``ros2 bag``,
 Foxglove and ``rosbags``:
 
 * header profile ``ros2``;
@@ -310,12 +310,14 @@ class _CdrFixer:
 def serialize_exact(msg) -> bytes:
     """Serialize an rclpy message to exactly the CDR bytes a raw subscriber receives.
 
-    ``rclpy.serialization.serialize_message`` (rmw_fastrtps) returns a buffer sized by
-    the typesupport's *estimated* serialized size and never writes alignment padding,
-    so its result has uninitialized padding bytes and, when the estimate is too large
-    (e.g. empty ``float64[]`` sequences as in a JointState without velocity/effort), a
-    tail of garbage bytes.  This function walks the serialized data along the
-    message's type layout, zeroes the padding and cuts the buffer at the true end.
+    ``rclpy.serialization.serialize_message`` (rmw_fastrtps) leaves alignment padding
+    uninitialized and can return a buffer longer than the data (trailing garbage, e.g.
+    up to 4 bytes per empty ``float64[]``: +8 for a JointState without velocity/effort, +3 for
+    std_msgs/Empty: the buffer apparently has the typesupport's size estimate).  This
+    function walks the serialized data along the message's type layout (``SLOT_TYPES``),
+    zeroes the padding and cuts the buffer at the true end.  Raw subscribers receive
+    the same bytes; their padding is zero as long as the publisher's DDS payload buffer
+    is fresh (Fast DDS reuses buffers without clearing them).
     ``wstring``/``wchar``/``long double`` fields are not supported.
     """
     from rclpy.serialization import serialize_message

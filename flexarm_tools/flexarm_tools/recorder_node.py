@@ -13,7 +13,7 @@ byte for byte.  Log time is the wall time the middleware received the message (r
 ``received_timestamp``, else ``time.time_ns()``); publish time is the message's source
 stamp, read straight from the CDR bytes for types whose first field is a
 ``std_msgs/Header`` or a ``builtin_interfaces/Time`` (JointState, DiagnosticArray,
-Clock, Log, ...), else (or when the stamp is zero) the log time.
+Clock, Log, ...; a lock-step stamp of 0 stays 0), else the log time.
 
 To disturb a lock-step loop as little as possible the recorder does not wake up per
 message: every ``POLL_PERIOD_S`` it takes all messages queued in its DDS readers in one
@@ -107,11 +107,11 @@ def has_leading_stamp(msg_class) -> bool:
 def stamp_ns(cdr: bytes, fallback: int) -> int:
     """Read the leading ``int32 sec, uint32 nanosec`` after the encapsulation header.
 
-    Returns ``fallback`` for a zero or negative stamp.
+    Returns ``fallback`` for a negative stamp (MCAP times are unsigned).
     """
     sec, nanosec = (_STAMP_LE if cdr[1] & 1 else _STAMP_BE)(cdr, 4)
     stamp = sec * _NS_PER_S + nanosec
-    return stamp if stamp > 0 else fallback
+    return stamp if stamp >= 0 else fallback
 
 
 class Recorder(Node):
