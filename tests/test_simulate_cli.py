@@ -112,3 +112,42 @@ def test_table_trajectory_scenario(tmp_path):
     _, data = read_csv(tmp_path / "o" / "run.csv")
     np.testing.assert_allclose(data[:, 13], np.interp(data[:, 0], t, th[:, 0]), atol=1e-5)
     assert abs(data[-1, 2] - data[-1, 14]) < 5e-3   # theta2 follows its ramp
+
+
+def test_run_mcap_holds_every_sample_and_matches_the_csv(run_dir):
+    """run.mcap (read with rosbags, an independent reader): one message per sample and topic,
+    stamps t_k, values equal to run.csv; joint_states' effort is the torque of the period ending
+    at t_k."""
+    from pathlib import Path
+
+    from rosbags.highlevel import AnyReader
+    _, data = read_csv(run_dir / "run.csv")
+    msgs = {}
+    with AnyReader([Path(run_dir / "run.mcap")]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        for conn, t_log, raw in reader.messages():
+            msgs.setdefault(conn.topic, []).append((t_log, reader.deserialize(raw, conn.msgtype)))
+    assert types == {"/clock": "rosgraph_msgs/msg/Clock",
+                     "/joint_states": "sensor_msgs/msg/JointState",
+                     "/flexarm/elastic_states": "sensor_msgs/msg/JointState",
+                     "/flexarm/desired_state": "sensor_msgs/msg/JointState",
+                     "/flexarm/effort_command": "sensor_msgs/msg/JointState",
+                     "/effort_controller/commands": "std_msgs/msg/Float64MultiArray"}
+    assert all(len(v) == len(data) for v in msgs.values())
+    stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+    js = msgs["/joint_states"]
+    assert [stamp(m) for _, m in js] == [k * 10**6 for k in range(len(data))]
+    assert [t for t, _ in js] == [stamp(m) for _, m in js]          # log time = stamp
+    assert list(js[0][1].name) == ["joint1", "joint2"]
+    np.testing.assert_array_equal([m.position for _, m in js], data[:, 1:3])
+    np.testing.assert_array_equal([m.velocity for _, m in js], data[:, 7:9])
+    np.testing.assert_array_equal([m.effort for _, m in js][1:], data[:-1, 19:21])
+    np.testing.assert_array_equal(js[0][1].effort, [0.0, 0.0])
+    es = msgs["/flexarm/elastic_states"]
+    np.testing.assert_array_equal([m.position for _, m in es], data[:, 3:7])
+    ds = msgs["/flexarm/desired_state"]
+    np.testing.assert_array_equal([m.position for _, m in ds], data[:, 13:19])
+    ec = msgs["/flexarm/effort_command"]
+    np.testing.assert_array_equal([m.effort for _, m in ec], data[:, 19:21])
+    np.testing.assert_array_equal([m.data for _, m in msgs["/effort_controller/commands"]],
+                                  data[:, 19:21])

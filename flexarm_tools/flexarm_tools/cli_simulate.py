@@ -1,7 +1,8 @@
 """scripts/simulate: run a scenario offline (plant and controller in one process).
 
-Writes DIR/run.csv (one row per control sample, or per --log-rate), DIR/summary.json and
-DIR/scenario.yaml (the resolved parameters, so the run can be repeated or re-run on its log).
+Writes DIR/run.csv (one row per control sample, or per --log-rate), DIR/summary.json,
+DIR/scenario.yaml (the resolved parameters, so the run can be repeated or re-run on its log) and
+DIR/run.mcap (the topics a lock-step ROS run records, see offline_bag).
 """
 from __future__ import annotations
 
@@ -52,6 +53,9 @@ def main(argv=None) -> int:
                     "ROS nodes, in one process, torque held over each control period.")
     scenario_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--no-mcap", action="store_true",
+                   help="do not write DIR/run.mcap (every control sample, the topics of a "
+                        "lock-step ROS run; slow for long 10 kHz runs)")
     args = p.parse_args(argv)
     try:
         scen, every = resolve(args)
@@ -64,12 +68,20 @@ def main(argv=None) -> int:
     if not args.quiet:
         print(f"simulate: {scen.name}, law {c.law}, {c.discretization} at {c.rate_hz:g} Hz, "
               f"{scen.duration:g} s", file=sys.stderr)
-    res = simulate(scen, every, progress=not args.quiet and scen.duration * c.rate_hz > 2e4)
-    summary = runfiles.write_run(out, scen, res.log, error=res.error)
+    # every sample is kept for run.mcap; run.csv is thinned to --log-rate
+    res = simulate(scen, 1 if not args.no_mcap else every,
+                   progress=not args.quiet and scen.duration * c.rate_hz > 2e4)
+    rows = res.log[::every] if not args.no_mcap else res.log
+    summary = runfiles.write_run(out, scen, rows, error=res.error)
+    if not args.no_mcap:
+        from .offline_bag import write_offline_mcap
+        from .simulation import period_ns
+        write_offline_mcap(out / "run.mcap", scen, res.log, period_ns(c.rate_hz))
     if not args.quiet:
         print(f"simulate: {res.steps} samples in {res.wall_time:.2f} s wall "
               f"(RTF {scen.duration / max(res.wall_time, 1e-9):.1f}); wrote {out}/run.csv, "
-              f"summary.json, scenario.yaml", file=sys.stderr)
+              f"summary.json, scenario.yaml{'' if args.no_mcap else ', run.mcap'}",
+              file=sys.stderr)
         runfiles.print_summary(summary)
     if res.error:
         print(f"simulate: {res.error}", file=sys.stderr)

@@ -1,0 +1,77 @@
+"""run.mcap of an offline run: the topics, types and stamps a lock-step ROS run records.
+
+Per control sample k (stamp t_k): /clock, /joint_states (position θ, velocity θ', effort = the
+torque applied over the period ending at t_k, zero at k = 0 — the plant node's convention),
+/flexarm/elastic_states, /flexarm/desired_state, /flexarm/effort_command (effort τ_k, stamp t_k)
+and /effort_controller/commands. Serialized with the nodes' own encoders (flexarm_msgs_cfg.cdr),
+written with mcap_io.BagWriter (rosbag2 layout); log time = publish time = the stamp (sim time).
+A metadata record ``flexarm`` carries the scenario, so plots and replays know what ran.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from flexarm_msgs_cfg import cdr, contract
+from flexarm_msgs_cfg.robot import COORD_NAMES, JOINT_NAMES, MODE_NAMES
+from flexarm_msgs_cfg.scenario import Scenario, scenario_to_dict
+
+from .mcap_io import BagWriter
+from .simulation import COL
+
+# topic key -> (name, type, QoS kind), in the order written per sample
+TOPICS = (
+    ("clock", "/clock", "rosgraph_msgs/msg/Clock", "clock"),
+    ("joint_states", "/" + contract.JOINT_STATES, "sensor_msgs/msg/JointState", "data"),
+    ("elastic_states", "/" + contract.ELASTIC_STATES, "sensor_msgs/msg/JointState", "data"),
+    ("desired_state", "/" + contract.DESIRED_STATE, "sensor_msgs/msg/JointState", "data"),
+    ("effort_command", "/" + contract.EFFORT_COMMAND, "sensor_msgs/msg/JointState", "data"),
+    ("effort_controller_commands", "/" + contract.EFFORT_CONTROLLER_COMMANDS,
+     "std_msgs/msg/Float64MultiArray", "data"),
+)
+
+
+def run_metadata(scen: Scenario) -> dict:
+    """The ``flexarm`` metadata record (strings only, as MCAP metadata requires)."""
+    c = scen.controller
+    return {"scenario": scen.name, "law": c.law, "discretization": c.discretization,
+            "rate_hz": repr(c.rate_hz), "trajectory_kind": str(scen.trajectory.get("kind", "")),
+            "robot_file": scen.robot_file,
+            "scenario_yaml": yaml.safe_dump(scenario_to_dict(scen), sort_keys=False)}
+
+
+def write_offline_mcap(path: Path, scen: Scenario, log: np.ndarray, period_ns: int) -> dict:
+    """Write the rows of ``log`` (columns of simulation.COLUMNS, one row per control sample) as
+    a lock-step run would record them. Returns the message count per topic."""
+    js = cdr.JointStateCodec(JOINT_NAMES, ("position", "velocity", "effort"))
+    es = cdr.JointStateCodec(MODE_NAMES, ("position", "velocity"))
+    ds = cdr.JointStateCodec(COORD_NAMES, ("position", "velocity"))
+    ec = cdr.JointStateCodec(JOINT_NAMES, ("effort",))
+    fa = cdr.Float64ArrayCodec(2)
+    c = COL
+    theta, dtheta = log[:, [c["theta1"], c["theta2"]]], log[:, [c["dtheta1"], c["dtheta2"]]]
+    delta = log[:, [c[f"delta{m}"] for m in ("11", "12", "21", "22")]]
+    ddelta = log[:, [c[f"ddelta{m}"] for m in ("11", "12", "21", "22")]]
+    q_d = log[:, [c["theta_d1"], c["theta_d2"]] + [c[f"delta_d{m}"] for m in ("11", "12", "21", "22")]]
+    qd_d = log[:, [c["dtheta_d1"], c["dtheta_d2"]] + [c[f"ddelta_d{m}"] for m in ("11", "12", "21", "22")]]
+    tau = log[:, [c["tau1"], c["tau2"]]]
+    stamps = (np.rint(log[:, 0] * 1e9 / period_ns).astype(np.int64) * period_ns).tolist()
+    applied = np.vstack([np.zeros((1, 2)), tau[:-1]])   # torque over the period ending at t_k
+    with BagWriter(path) as bag:
+        for _, name, typ, kind in TOPICS:
+            bag.add_topic(name, typ, contract.qos(kind))
+        bag.add_metadata("flexarm", run_metadata(scen))
+        names = [t[1] for t in TOPICS]
+        w = bag.write
+        for k, t_ns in enumerate(stamps):
+            w(names[0], cdr.encode_clock(t_ns), t_ns, t_ns)
+            w(names[1], js.encode(t_ns, position=theta[k], velocity=dtheta[k], effort=applied[k]),
+              t_ns, t_ns)
+            w(names[2], es.encode(t_ns, position=delta[k], velocity=ddelta[k]), t_ns, t_ns)
+            w(names[3], ds.encode(t_ns, position=q_d[k], velocity=qd_d[k]), t_ns, t_ns)
+            w(names[4], ec.encode(t_ns, effort=tau[k]), t_ns, t_ns)
+            w(names[5], fa.encode(tau[k]), t_ns, t_ns)
+        counts = dict(bag.counts)
+    return counts
