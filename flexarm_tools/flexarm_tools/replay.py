@@ -1,11 +1,258 @@
-"""Placeholder for the `replay` executable (created by the packaging setup; replace me)."""
+"""scripts/replay: play a recorded run back, or re-run the controller on its measurements.
+
+    scripts/replay run.mcap [--rate-factor F] [--start S] [--topics T ...] [--loop] [--clock]
+        republishes the recorded messages (the bytes as recorded) with their original timing,
+        as `ros2 bag play` does: log-time gaps divided by F, starting S seconds into the file,
+        only the given topics, over and over with --loop; --clock publishes /clock from the log
+        time (for nodes on sim time; a recorded /clock is then not replayed).
+
+    scripts/replay --controller run.mcap [--params FILE] [--out DIR]
+        feeds the recorded states (joint_states + elastic_states, paired by stamp) to the
+        controller offline, in stamp order, and compares its commands with the recorded
+        effort_command: bit-exact for a lock-step run with the same parameters. The parameters
+        default to the scenario recorded in the file's ``flexarm`` metadata (or a scenario.yaml
+        beside it); --params takes any scenario file, e.g. other gains, to see what another
+        controller would have done on the same measurements. Writes DIR/controller_replay.csv,
+        DIR/controller_replay.json and DIR/controller_replay.png (the difference over time).
+"""
+from __future__ import annotations
+
+import argparse
+import json
 import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flexarm_msgs_cfg import cdr, contract
+from flexarm_msgs_cfg.params import ParameterError
+from flexarm_msgs_cfg.scenario import load_scenario
 
 
-def main(argv=None):
-    print('flexarm_tools replay: not implemented', file=sys.stderr)
-    return 1
+def read_metadata(path: Path) -> dict:
+    from mcap.reader import make_reader
+    with open(path, "rb") as fh:
+        for rec in make_reader(fh).iter_metadata():
+            if rec.name == "flexarm":
+                return dict(rec.metadata)
+    return {}
 
 
-if __name__ == '__main__':
+def scenario_for(path: Path, params: str | None):
+    """The scenario to re-run: --params, else the recorded metadata, else scenario.yaml beside."""
+    if params:
+        return load_scenario(params)
+    meta = read_metadata(path)
+    if "scenario_yaml" in meta:
+        with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as fh:
+            fh.write(meta["scenario_yaml"])
+        return load_scenario(fh.name)
+    beside = path.parent / "scenario.yaml"
+    if beside.exists():
+        return load_scenario(beside)
+    raise ParameterError(f"{path}: no scenario recorded in the file and no scenario.yaml beside "
+                         "it; give one with --params")
+
+
+def _states(path: Path):
+    """{stamp: [q (6), qd (6) or None for an empty elastic velocity, recorded tau]}."""
+    from mcap.reader import make_reader
+    js = cdr.JointStateCodec(contract.JOINT_NAMES, ("position", "velocity", "effort"),
+                             required=("position", "velocity"))
+    ec = cdr.JointStateCodec(contract.JOINT_NAMES, ("effort",))
+    names = {"/" + contract.JOINT_STATES: "js", "/" + contract.ELASTIC_STATES: "es",
+             "/" + contract.EFFORT_COMMAND: "cmd"}
+    rows: dict = {}
+    with open(path, "rb") as fh:
+        for _s, ch, msg in make_reader(fh).iter_messages():
+            kind = names.get("/" + ch.topic.lstrip("/"))
+            if kind is None:
+                continue
+            try:
+                if kind == "es":
+                    rec = cdr.decode_joint_state(msg.data)
+                    pos = {n: i for i, n in enumerate(rec.names)}
+                    d = np.array([rec.position[pos[n]] for n in contract.MODE_NAMES])
+                    dd = (np.array([rec.velocity[pos[n]] for n in contract.MODE_NAMES])
+                          if len(rec.velocity) else None)
+                    stamp, val = rec.stamp_ns, (d, dd)
+                else:
+                    stamp, f = (js if kind == "js" else ec).decode(msg.data)
+                    val = (f["position"].copy(), f["velocity"].copy()) if kind == "js" else \
+                        f["effort"].copy()
+            except (cdr.CdrError, KeyError, IndexError):
+                continue   # rejected by the nodes too: not a sample
+            rows.setdefault(stamp, {})[kind] = val
+    return rows
+
+
+def controller_replay(path: Path, params: str | None, out: Path) -> dict:
+    """Re-run the controller on the recorded states; compare with the recorded commands."""
+    from .simulation import build
+    scen = scenario_for(path, params)
+    _, ctrl = build(scen)
+    ctrl.reset()
+    rows = _states(path)
+    stamps = sorted(s for s, r in rows.items() if "js" in r and "es" in r)
+    if not stamps:
+        raise ParameterError(f"{path}: no paired joint_states/elastic_states samples")
+    origin = 0 if stamps[0] == 0 else stamps[0]   # lock-step starts at 0; real time: first stamp
+    table = np.full((len(stamps), 5), np.nan)      # t, tau1, tau2 (replayed), recorded tau1, tau2
+    prev = None
+    for i, s in enumerate(stamps):
+        (th, dth), (d, dd) = rows[s]["js"], rows[s]["es"]
+        if dd is None:   # a driver without delta': backward difference, as the node does
+            dd = np.zeros(4) if prev is None else (d - prev[1]) / ((s - prev[0]) * 1e-9)
+            prev = (s, d)
+        t = (s - origin) * 1e-9
+        tau, _, _, _ = ctrl.update(t, np.concatenate([th, d]), np.concatenate([dth, dd]))
+        table[i, :3] = (t, tau[0], tau[1])
+        if "cmd" in rows[s]:
+            table[i, 3:5] = rows[s]["cmd"]
+    diff = table[:, 1:3] - table[:, 3:5]
+    have = np.isfinite(diff).all(axis=1)
+    report = {"file": str(path), "scenario": scen.name, "law": scen.controller.law,
+              "discretization": scen.controller.discretization,
+              "rate_hz": scen.controller.rate_hz, "params": params or "recorded",
+              "samples": len(stamps), "compared": int(have.sum()),
+              "max_abs_diff": float(np.abs(diff[have]).max()) if have.any() else None,
+              "bit_exact": bool(have.any() and np.array_equal(table[have, 1:3], table[have, 3:5]))}
+    out.mkdir(parents=True, exist_ok=True)
+    np.savetxt(out / "controller_replay.csv", table, delimiter=",", fmt="%.17g",
+               header="t,tau1_replayed,tau2_replayed,tau1_recorded,tau2_recorded", comments="")
+    (out / "controller_replay.json").write_text(json.dumps(report, indent=1))
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for j in range(2):
+        ax.plot(table[have, 0], diff[have, j], lw=0.8, label=f"tau{j + 1} replayed - recorded")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("difference [N m]")
+    ax.set_title(f"controller re-run on {path.name}: max |diff| = {report['max_abs_diff']:.3g} N m")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "controller_replay.png", dpi=120)
+    plt.close(fig)
+    return report
+
+
+def play(path: Path, rate_factor: float, start: float, topics, loop: bool, clock: bool,
+         delay: float = 2.0) -> int:
+    """Republish the recorded bytes with their original timing (rclpy)."""
+    import rclpy
+    from mcap.reader import make_reader
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from flexarm_msgs_cfg.node_support import StopFlag, finish_publishers
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        msgs = [(m.log_time, ch.topic, sch.name, bytes(m.data))
+                for sch, ch, m in reader.iter_messages(log_time_order=True)
+                if (not topics or ch.topic in topics) and not (clock and ch.topic == "/clock")]
+    if not msgs:
+        print(f"replay: nothing to play in {path}", file=sys.stderr)
+        return 1
+    t0 = msgs[0][0] + int(start * 1e9)
+    msgs = [m for m in msgs if m[0] >= t0]
+    rclpy.init()
+    stop = StopFlag()
+    stop.install()
+    node = rclpy.create_node("flexarm_replay")
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                     reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    import importlib
+    pubs = {}
+    for _, topic, typ, _ in msgs:
+        if topic not in pubs:
+            pkg, _, name = typ.split("/")
+            cls = getattr(importlib.import_module(f"{pkg}.msg"), name)
+            pubs[topic] = node.create_publisher(cls, topic, qos)
+    clock_pub = node.create_publisher(Clock, "/clock", 10) if clock else None
+    print(f"replay: {len(msgs)} messages on {len(pubs)} topics from {path} at x{rate_factor:g}",
+          file=sys.stderr)
+    # like `ros2 bag play --delay`: give subscribers time to match before the first message
+    deadline = time.monotonic() + delay
+    while time.monotonic() < deadline and not stop.stopped:
+        if all(p.get_subscription_count() > 0 for p in pubs.values()):
+            break
+        time.sleep(0.02)
+    sent = 0
+    try:
+        while not stop.stopped:
+            wall0 = time.monotonic_ns()
+            for log_time, topic, _, data in msgs:
+                due = wall0 + int((log_time - t0) / rate_factor)
+                while not stop.stopped:
+                    left = due - time.monotonic_ns()
+                    if left <= 0:
+                        break
+                    time.sleep(min(left * 1e-9, 0.05))
+                if stop.stopped:
+                    break
+                if clock_pub is not None:
+                    clock_pub.publish(Clock(clock=_time_msg(log_time)))
+                pubs[topic].publish(data)
+                sent += 1
+            if not loop:
+                break
+    finally:
+        finish_publishers(list(pubs.values()))   # reliable readers get the tail before we exit
+        print(f"replay: published {sent} messages", file=sys.stderr)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _time_msg(ns: int):
+    from builtin_interfaces.msg import Time
+    sec, nsec = cdr.split_stamp(ns)
+    return Time(sec=sec, nanosec=nsec)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="scripts/replay", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("mcap", help="a run.mcap (scripts/run, scripts/simulate or the recorder)")
+    p.add_argument("--controller", action="store_true",
+                   help="re-run the controller on the recorded states instead of publishing")
+    p.add_argument("--params", metavar="FILE", help="scenario file for --controller")
+    p.add_argument("--out", metavar="DIR", help="--controller output (default: beside the file)")
+    p.add_argument("--rate-factor", type=float, default=1.0, metavar="F")
+    p.add_argument("--start", type=float, default=0.0, metavar="S", help="start offset [s]")
+    p.add_argument("--topics", nargs="+", metavar="T", help="only these topics")
+    p.add_argument("--loop", action="store_true")
+    p.add_argument("--clock", action="store_true", help="publish /clock from the log time")
+    p.add_argument("--delay", type=float, default=2.0, metavar="S",
+                   help="wait up to S seconds for subscribers of every topic before playing")
+    args = p.parse_args(argv)
+    path = Path(args.mcap)
+    if not path.is_file():
+        print(f"replay: {path}: no such file", file=sys.stderr)
+        return 2
+    if not (args.rate_factor > 0):
+        print(f"replay: --rate-factor must be > 0, got {args.rate_factor}", file=sys.stderr)
+        return 2
+    try:
+        if args.controller:
+            out = Path(args.out) if args.out else path.parent / "controller_replay"
+            r = controller_replay(path, args.params, out)
+            print(f"replay: controller re-run on {r['samples']} samples ({r['compared']} with a "
+                  f"recorded command): max |tau replayed - recorded| = {r['max_abs_diff']} N m"
+                  f"{' (bit-exact)' if r['bit_exact'] else ''}; wrote {out}/controller_replay."
+                  "{csv,json,png}", file=sys.stderr)
+            return 0
+        return play(path, args.rate_factor, args.start, args.topics, args.loop, args.clock,
+                    args.delay)
+    except ParameterError as exc:
+        print(f"replay: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
     sys.exit(main())
