@@ -66,3 +66,20 @@ def test_lockstep_log_rate_thinning(repo_root, tmp_path, ros_domain_id):
     off = simulate(scen, log_every=10).log[:, :len(CSV_COLUMNS)]
     assert ros.shape == off.shape == (101, len(CSV_COLUMNS))
     assert np.abs(ros - off).max() <= 1e-9
+
+
+def test_lockstep_csv_from_mcap_recording(repo_root, tmp_path, ros_domain_id):
+    """The final design: scripts/run records run.mcap (recorder node) and run.csv is derived
+    from the recorded messages; the same rows as the offline run and as the in-process logger."""
+    out = tmp_path / "ros"
+    _ros_run(repo_root, out, "paper-3.2-sine", 1000.0, "sampled", 2.0, ros_domain_id,
+             ("--csv-from", "mcap"))
+    assert (out / "run.mcap").stat().st_size > 0
+    info = json.loads((out / "run_info.json").read_text())
+    assert info["csv_source"] == "mcap" and info["mcap"]["same_rows_as_logger"]
+    _, ros = read_csv(out / "run.csv")
+    scen = load_scenario("paper-3.2-sine").with_overrides(duration=2.0, rate_hz=1000.0,
+                                                          discretization="sampled")
+    off = simulate(scen).log[:, :len(CSV_COLUMNS)]
+    assert ros.shape == off.shape
+    assert np.abs(ros - off).max() <= 1e-9

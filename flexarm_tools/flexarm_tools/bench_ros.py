@@ -256,6 +256,31 @@ realtime_latency_p99_ms = realtime_latency_p50_ms
 realtime_missed_fraction = realtime_latency_p50_ms
 
 
+# ---------------------------------------------------------------------------- recording
+def recording_figures(repeats: int = 3, duration: float = 2.0) -> dict:
+    """recorder_overhead_ratio: lock-step steps/s (1 kHz sampled, scripts/run) without the
+    recorder divided by with it, runs alternating (same machine load), medians;
+    mcap_mb_per_min: size of the recorded run.mcap per minute of run time."""
+    from flexarm_msgs_cfg.scenario import load_scenario
+    from .launcher import run as launch
+    scen = load_scenario("paper-3.2-sine").with_overrides(duration=duration, rate_hz=1000.0,
+                                                          discretization="sampled")
+    rates = {True: [], False: []}
+    size = None
+    with tempfile.TemporaryDirectory(prefix="flexarm-bench-rec-") as tmp:
+        for i in range(repeats):
+            for record in (False, True):
+                out = Path(tmp) / f"{i}-{record}"
+                info = launch(scen, "lockstep", out, quiet=True, record=record)
+                rates[record].append(info.get("plant_stats", {}).get("steps_per_s", float("nan")))
+                if record and (out / "run.mcap").exists():
+                    size = (out / "run.mcap").stat().st_size
+    off, on = statistics.median(rates[False]), statistics.median(rates[True])
+    return {"recorder_overhead_ratio": off / on, "lockstep_steps_per_s_no_recorder": off,
+            "lockstep_steps_per_s_recorder": on,
+            "mcap_mb_per_min": (size / 1e6) / (duration / 60.0) if size else float("nan")}
+
+
 # ---------------------------------------------------------------------------- all
 def run(quick: bool = False, repeats: int | None = None) -> dict:
     """Every figure; lock-step and ping-pong alternate (same machine load), medians."""
@@ -276,6 +301,7 @@ def run(quick: bool = False, repeats: int | None = None) -> dict:
     res["lockstep_vs_pingpong"] = res["lockstep_steps_per_s"] / res["pingpong_steps_per_s"]
     res["lockstep_runs"], res["pingpong_runs"], res["pingpong_raw_runs"] = ls, pp, raw
     res.update(realtime_stats(10.0 if quick else 60.0))
+    res.update(recording_figures(1 if quick else 3, 1.0 if quick else 5.0))
     return res
 
 

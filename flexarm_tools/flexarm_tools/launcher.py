@@ -17,6 +17,10 @@
    scripts/simulate), summary.json, scenario.yaml, run_info.json (domain, exit codes, message
    counts, plant timing statistics) and the node logs DIR/plant.log, DIR/controller.log.
 
+By default the recorder node also records every topic into DIR/run.mcap (started first; the
+plant waits for it too) and run_info says whether the recording gives the same rows as the
+logger; ``--no-record`` leaves it out, ``--csv-from mcap`` derives run.csv from the recording.
+
 Exit code 0 if both nodes ended cleanly and (lock-step) every sample has a row; 1 otherwise;
 2 for invalid arguments.
 """
@@ -142,10 +146,25 @@ class Logger:
         self.data = {k: [] for k in self.TOPICS}
         self.stamps = {k: set() for k in self.TOPICS}
         self.last_message = time.monotonic()
-        q = contract.qos("recorder")
+        q = self.qos()
         for key in self.TOPICS:
             self.subs[key] = self.loop.subscribe(key, contract.TOPICS[key].name, q,
                                                  self._handler(key))
+
+    @staticmethod
+    def qos():
+        """Reliable, transient-local, deep history: a writer this reader matched late still
+        sends what it published before (our nodes publish transient-local, contract "data"),
+        and nothing it has received is overwritten before it is taken."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=contract.RECORDER_DEPTH,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+    def readers(self, keys) -> int:
+        """The fewest subscriptions (in the ROS graph) any topic of ``keys`` has."""
+        return min(len(self.node.get_subscriptions_info_by_topic(contract.TOPICS[k].name))
+                   for k in keys)
 
     def matched(self, keys) -> bool:
         """True when every topic of ``keys`` has a matched publisher."""
@@ -241,8 +260,14 @@ class _StartError(Exception):
 
 def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = None,
         timeout: float | None = None, from_source: bool = False, quiet: bool = False,
-        root: Path | None = None) -> dict:
-    """Run ``scen`` through the nodes; writes the run directory; returns run_info."""
+        root: Path | None = None, record: bool = False, csv_source: str = "logger") -> dict:
+    """Run ``scen`` through the nodes; writes the run directory; returns run_info.
+
+    ``record``: also record DIR/run.mcap with the recorder node (flexarm_tools recorder_node);
+    ``csv_source``: "logger" (the in-process logger) or "mcap" (the recording) gives run.csv;
+    with both available, run_info says whether the two give the same rows."""
+    if csv_source == "mcap" and not record:
+        raise ValueError("csv_source='mcap' needs record=True")
     from . import runfiles, runlog
     root = root or find_root()
     out.mkdir(parents=True, exist_ok=True)
@@ -259,7 +284,11 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
     if stats_file.exists():
         stats_file.unlink()
     params = out / "params.yaml"
-    write_params(params, scen, mode, {"stats_file": str(stats_file), "min_subscribers": 2})
+    write_params(params, scen, mode, {"stats_file": str(stats_file),
+                                      "min_subscribers": 3 if record else 2})
+    mcap = out / "run.mcap"
+    if record and mcap.exists():
+        mcap.unlink()
     info = {"scenario": scen.name, "mode": mode, "rate_hz": c.rate_hz, "law": c.law,
             "discretization": c.discretization, "duration": scen.duration,
             "expected_samples": nsteps, "log_every": log_every, "ros_domain_id": dom}
@@ -283,11 +312,19 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
             procs[name] = (subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT,
                                             cwd=os.getcwd(), start_new_session=True), fh)
             return procs[name][0]
-        # The controller first, and the plant only when the logger has discovered the
-        # controller's publishers (the plant itself waits for the logger on its own topics:
-        # min_subscribers = 2), so the logger gets every message from the first one on.
+        # The controller first, and the plant only when the logger (and the recorder) have
+        # discovered the controller's publishers (the plant itself waits for them on its own
+        # topics: min_subscribers), so they get every message from the first one on.
+        if record:
+            cmd = node_command(root, "flexarm_tools", "recorder_node") + ["-o", str(mcap)]
+            fh = open(out / "recorder.log", "w")
+            procs["recorder"] = (subprocess.Popen(cmd, env=env, stdout=fh,
+                                                  stderr=subprocess.STDOUT, cwd=os.getcwd(),
+                                                  start_new_session=True), fh)
         ctrl = start("controller", "flexarm_controller", "controller_node")
-        while not logger.matched(("effort_command", "desired_state")):
+        readers = 2 if record else 1
+        while not (logger.matched(("effort_command", "desired_state"))
+                   and logger.readers(("effort_command", "desired_state")) >= readers):
             logger.spin(0.05)
             if ctrl.poll() is not None:
                 error = f"controller exited at start-up (code {ctrl.returncode})"
@@ -322,7 +359,7 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
         pass
     finally:
         codes = {}
-        for name in ("plant", "controller"):
+        for name in ("plant", "controller", "recorder"):
             if name in procs:
                 proc, fh = procs[name]
                 codes[name] = stop_process(proc, name)
@@ -347,9 +384,23 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
         info["plant_stats"] = {}
     if info["plant_stats"].get("error"):
         error = error or info["plant_stats"]["error"]
-    log, rep = runlog.rows_from_messages(records, period, log_every,
-                                         origin_ns=0 if mode == "lockstep" else None)
+    origin = 0 if mode == "lockstep" else None
+    log, rep = runlog.rows_from_messages(records, period, log_every, origin_ns=origin)
     info["rows"] = rep
+    if record:
+        try:
+            mlog, mrep = runlog.rows_from_messages(runlog.records_from_mcap(mcap), period,
+                                                   log_every, origin_ns=origin)
+            info["mcap"] = {"file": str(mcap), "rows": mrep,
+                            "same_rows_as_logger": bool(mlog.shape == log.shape
+                                                        and (mlog == log).all())}
+            if csv_source == "mcap":
+                log, info["rows"] = mlog, mrep
+        except Exception as exc:      # a missing or broken recording: reported, not fatal
+            info["mcap"] = {"file": str(mcap), "error": repr(exc)}
+            if csv_source == "mcap":
+                error = error or f"no rows from {mcap}: {exc!r}"
+    info["csv_source"] = csv_source
     expected_rows = (nsteps - 1) // log_every + 1
     info["expected_rows"] = expected_rows
     if mode == "lockstep" and not error and len(log) != expected_rows:
@@ -395,8 +446,16 @@ def main(argv=None) -> int:
     p.add_argument("--from-source", action="store_true",
                    help="start the nodes from the source tree (python -m) instead of the "
                         "colcon install space")
+    p.add_argument("--no-record", dest="record", action="store_false",
+                   help="do not record DIR/run.mcap (by default the recorder node records every "
+                        "topic, rosbag2-compatible)")
+    p.add_argument("--csv-from", choices=("logger", "mcap"), default="logger",
+                   help="run.csv from the in-process logger (default) or from run.mcap")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
+    if args.csv_from == "mcap" and not args.record:
+        print("run: --csv-from mcap needs the recording (drop --no-record)", file=sys.stderr)
+        return 2
     try:
         scen, every = resolve(args)
     except ParameterError as exc:
@@ -406,7 +465,7 @@ def main(argv=None) -> int:
         print(f"run: --domain-id {args.domain_id}: must be in 0..232", file=sys.stderr)
         return 2
     info = run(scen, args.mode, Path(args.out), every, args.domain_id, args.timeout,
-               args.from_source, args.quiet)
+               args.from_source, args.quiet, record=args.record, csv_source=args.csv_from)
     if info["error"] == "interrupted":
         return 130
     return 1 if info["error"] else 0

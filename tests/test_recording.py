@@ -1,0 +1,105 @@
+"""Every run has a run.mcap: the recorder's file of a lock-step ROS run, read with rosbags (an
+independent reader), holds exactly one message per step on every state, command and desired-state
+topic, with the stamps and values of the run, the rosbag2 layout and QoS metadata; it carries the
+same messages as the offline simulator's run.mcap for the same parameters."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from flexarm_tools.runfiles import read_csv
+
+pytestmark = pytest.mark.timeout(900)
+
+DATA_TOPICS = ("/joint_states", "/flexarm/elastic_states", "/flexarm/effort_command",
+               "/flexarm/desired_state", "/effort_controller/commands")
+
+
+def _messages(path):
+    from rosbags.highlevel import AnyReader
+    with AnyReader([Path(path)]) as reader:
+        conns = {c.topic: c for c in reader.connections}
+        msgs = {}
+        for conn, t_log, raw in reader.messages():
+            msgs.setdefault(conn.topic, []).append((t_log, bytes(raw),
+                                                    reader.deserialize(raw, conn.msgtype)))
+    return conns, msgs
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, repo_root):
+    """The same 2 s scenario through the nodes (recorded) and offline."""
+    base = tmp_path_factory.mktemp("rec")
+    args = ["--scenario", "paper-3.2-sine", "--rate", "1000", "--discretization", "sampled",
+            "--duration", "2"]
+    r = subprocess.run(["bash", str(repo_root / "scripts" / "run"), *args, "--out",
+                        str(base / "ros")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    subprocess.run([sys.executable, "-m", "flexarm_tools.cli_simulate", *args, "--out",
+                    str(base / "sim"), "--quiet"], check=True, timeout=600)
+    return base / "ros", base / "sim"
+
+
+def test_one_message_per_step_with_the_run_stamps(runs):
+    ros, _ = runs
+    conns, msgs = _messages(ros / "run.mcap")
+    for topic in DATA_TOPICS:
+        assert len(msgs[topic]) == 2001, (topic, len(msgs[topic]))
+    for topic in DATA_TOPICS[:4]:
+        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, _, m in msgs[topic]]
+        assert stamps == [k * 10**6 for k in range(2001)], topic
+    assert "/rosout" in conns and "/diagnostics" in conns
+    _, data = read_csv(ros / "run.csv")
+    np.testing.assert_array_equal([m.position for _, _, m in msgs["/joint_states"]], data[:, 1:3])
+    np.testing.assert_array_equal([m.effort for _, _, m in msgs["/flexarm/effort_command"]],
+                                  data[:, 19:21])
+
+
+def test_rosbag2_layout_and_qos_metadata(runs):
+    from mcap.reader import make_reader
+    ros, _ = runs
+    with open(ros / "run.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert header.profile == "ros2"
+    assert summary.statistics.message_count > 5 * 2001
+    assert all(s.encoding == "ros2msg" for s in summary.schemas.values())
+    assert all(c.message_encoding == "cdr" for c in summary.channels.values())
+    assert summary.chunk_indexes and all(ci.compression in ("zstd", "lz4")
+                                         for ci in summary.chunk_indexes)
+    js = [s for s in summary.schemas.values() if s.name == "sensor_msgs/msg/JointState"][0]
+    text = js.data.decode()
+    assert "=" * 80 + "\nMSG: std_msgs/Header" in text
+    assert "=" * 80 + "\nMSG: builtin_interfaces/Time" in text
+    for ch in summary.channels.values():
+        if ch.topic in DATA_TOPICS:
+            qos = yaml.safe_load(ch.metadata["offered_qos_profiles"])
+            assert qos and qos[0]["reliability"] in ("reliable", 1)
+    assert "rosbag2" in meta and "serialized_metadata" in meta["rosbag2"]
+
+
+def test_same_messages_as_the_offline_run(runs):
+    """The simulator's run.mcap carries the topics, types, stamps and values the nodes publish."""
+    ros, sim = runs
+    c_ros, m_ros = _messages(ros / "run.mcap")
+    c_sim, m_sim = _messages(sim / "run.mcap")
+    for topic in DATA_TOPICS:
+        assert c_ros[topic].msgtype == c_sim[topic].msgtype
+        a, b = m_ros[topic], m_sim[topic]
+        assert len(a) == len(b) == 2001, topic
+        for (_, _, x), (_, _, y) in zip(a, b):
+            if hasattr(x, "header"):
+                assert (x.header.stamp.sec, x.header.stamp.nanosec) == \
+                    (y.header.stamp.sec, y.header.stamp.nanosec)
+                assert list(x.name) == list(y.name)
+                for f in ("position", "velocity", "effort"):
+                    np.testing.assert_array_equal(getattr(x, f), getattr(y, f))
+            else:
+                np.testing.assert_array_equal(x.data, y.data)
