@@ -19,8 +19,8 @@ applies nothing: there is no arm. ``--fault`` breaks exactly one thing:
   slow_rate               half the rate
   no_elastic              no elastic_states publisher
   best_effort_qos         state publishers best-effort
-  volatile_qos            state publishers volatile (the controller's transient-local reader
-                          does not match)
+  volatile_qos            state publishers volatile (allowed: the controller's reader is
+                          volatile, check_driver passes it)
   empty_elastic_velocity  elastic_states velocity empty (allowed: WARN only)
   steady_clock_stamps     stamps from the monotonic (boot) clock instead of ROS time
   no_diagnostics          no /diagnostics (WARN only)

@@ -42,7 +42,8 @@ FAULTS = {
     "no_elastic": (1, {"elastic_states.topic": "FAIL", "elastic_states.qos": "FAIL",
                        "elastic_states.samples": "FAIL", "pairing": "FAIL"}),
     "best_effort_qos": (1, {"joint_states.qos": "FAIL", "elastic_states.qos": "FAIL"}),
-    "volatile_qos": (1, {"joint_states.qos": "FAIL", "elastic_states.qos": "FAIL"}),
+    # volatile writers are allowed: the controller's (and the recorder's) readers are volatile
+    "volatile_qos": (0, {"joint_states.qos": "PASS", "elastic_states.qos": "PASS"}),
     "steady_clock_stamps": (1, {"joint_states.latency": "FAIL", "elastic_states.latency": "FAIL"}),
     "no_command_input": (1, {"command_input": "FAIL"}),
     "empty_elastic_velocity": (0, {"elastic_states.velocity": "WARN"}),

@@ -16,6 +16,13 @@ zero). A self-resetting stop resumes after ``resume_samples`` consecutive valid 
 one only after `reset` (deactivate/activate). On resuming, delta_d and delta_d' restart from the
 measured delta, delta' (zero elastic error, so no torque step from the elastic rows; the report's
 delta_d(0) = 0 only fits an arm at rest), the (3.56) clock restarts, theta_d(t) continues.
+
+Stamps: after a stamp went backwards the new (older) stamp is the reference, so a driver whose
+stamps restarted (a restarted lock-step simulation, a clock stepped back) is followed after
+``resume_samples`` states instead of being refused forever. A state whose stamp repeats the last
+one is a ``duplicate`` when it was answered (command, resume or stop); a repeat of a state that
+was held is looked at again (a lock-step plant re-publishes the state it waits for: after
+`reset` that repeat resumes), without counting towards ``resume_samples``.
 """
 from __future__ import annotations
 
@@ -24,6 +31,7 @@ from dataclasses import dataclass, field
 
 SELF_RESETTING = ("stale", "nonfinite", "stamp_backwards")
 LATCHED = ("overspeed", "deflection")
+ANSWERED = ("command", "resume", "stop")
 
 
 @dataclass
@@ -43,29 +51,51 @@ class StateSupervisor:
     _last_valid_ns: int = -1       # receiver clock of the last valid state
     _good_run: int = 0
     _started: bool = False         # a first valid state has been seen
+    _last_outcome: str = ""
+
+    def __post_init__(self):
+        for name in ("period_ns", "stale_periods", "resume_samples"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+        for name in ("v_max", "delta_bound"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name}: must be finite and > 0, got {v!r}")
+
+    @property
+    def stale_ns(self) -> int:
+        return self.stale_periods * self.period_ns
 
     def _stop(self, reason: str) -> str:
         self.counts[reason] += 1
+        self._good_run = 0
         if self.active:
             self.active = False
             self.stops += 1
             self.fault = reason
             self.latched = reason in LATCHED
-            self._good_run = 0
             return "stop"
         if reason in LATCHED and not self.latched:
             self.latched, self.fault = True, reason
-        self._good_run = 0
         return "hold"
 
     def observe(self, stamp_ns: int, q, qd, now_ns: int) -> str:
         """Classify a state: "command" (compute and send), "stop" (send zero once, then
         silence), "resume" (re-initialize, then command), "hold" (send nothing), "duplicate"."""
-        if stamp_ns == self._last_stamp:
+        out = self._observe(stamp_ns, q, qd, now_ns)
+        if out != "duplicate":
+            self._last_outcome = out
+        return out
+
+    def _observe(self, stamp_ns, q, qd, now_ns) -> str:
+        repeat = stamp_ns == self._last_stamp
+        if repeat and self._last_outcome in ANSWERED:
             return "duplicate"
         if not all(math.isfinite(v) for v in q) or not all(math.isfinite(v) for v in qd):
             return self._stop("nonfinite")
         if stamp_ns < self._last_stamp:
+            self._last_stamp = stamp_ns          # the new reference (a restart of the stamps)
             return self._stop("stamp_backwards")
         self._last_stamp = stamp_ns
         if math.sqrt(sum(v * v for v in qd)) > self.v_max:
@@ -73,19 +103,24 @@ class StateSupervisor:
         if max(abs(v) for v in q[2:]) > self.delta_bound:
             return self._stop("deflection")
         self._last_valid_ns = now_ns
-        if not self._started:
-            self._started = True
-            return "command" if self.active else "hold"
+        self._started = True
         if self.active:
             return "command"
         if self.latched or self.fault == "inactive":
             return "hold"
-        self._good_run += 1
+        if not repeat:
+            self._good_run += 1
         if self._good_run >= self.resume_samples:
             self.active, self.fault = True, ""
             self.resumes += 1
             return "resume"
         return "hold"
+
+    def restart(self, stamp_ns: int) -> None:
+        """The driver restarted on purpose (lock-step: its stamps start again at 0): take
+        ``stamp_ns`` as the new reference without a stop."""
+        self._last_stamp = stamp_ns - 1
+        self._last_outcome = ""
 
     def tick(self, now_ns: int) -> str:
         """Between states: "stop" once when they have gone stale, else ""."""
@@ -94,13 +129,23 @@ class StateSupervisor:
             return self._stop("stale")
         return ""
 
-    def deactivate(self) -> None:
+    def deadline_ns(self) -> int | None:
+        """Receiver time at which `tick` would stop for staleness (None: it cannot)."""
+        if self.active and self._started:
+            return self._last_valid_ns + self.stale_periods * self.period_ns + 1
+        return None
+
+    def deactivate(self) -> bool:
+        """Stop commanding until `reset`; True if it was commanding (send zero once)."""
+        was = self.active
         self.active, self.fault, self.latched = False, "inactive", False
+        self._good_run = 0
+        return was
 
     def reset(self) -> None:
         """Activate (again): clears a latched stop; the next valid state resumes."""
         self.active, self.fault, self.latched = False, "", False
-        self._good_run = self.resume_samples - 1   # the next valid state resumes
+        self._good_run = self.resume_samples       # the next valid state (even a repeat) resumes
 
     def status(self) -> dict:
         d = {f"fault_{k}": v for k, v in self.counts.items()}

@@ -5,10 +5,13 @@ Topic names are relative (they follow a node namespace, e.g. ``__ns:=/arm1``), e
 and ``/diagnostics`` which are global by ROS convention; every name can be remapped with standard
 ROS remapping (``--ros-args -r joint_states:=/my/joint_states``).
 
-QoS of the data topics: reliable, keep-last `QOS_DEPTH`, transient-local. Transient-local makes a
-reader that matches late (discovery race at start-up, a recorder started after the nodes) still
-receive the samples it missed (up to the depth), and is compatible with volatile readers
-(``ros2 topic echo``, rviz, robot_state_publisher get the live stream only).
+QoS of the data topics: the nodes *publish* reliable, keep-last `QOS_DEPTH`, transient-local
+(`qos("data")`): a transient-local writer matches readers of either durability, and a reader
+that asks for transient-local and matches late (a recorder started after the nodes) still gets
+the samples it missed. The nodes *subscribe* reliable, keep-last, **volatile** (`qos("reader")`):
+a volatile reader matches writers of either durability, so a hardware driver or a ros2_control
+controller with the ROS default QoS (volatile) is heard, and no history of an earlier run is
+replayed into a node (a stale command or state would be taken for a live one).
 """
 from __future__ import annotations
 
@@ -61,15 +64,22 @@ RECORDER_DEPTH = 100000  # a recorder's reader history (never overwrites what it
 
 
 def qos(kind: str = "data"):
-    """rclpy QoSProfile: "data" (the state/command topics), "recorder" (a logging reader of the
-    data topics: deeper history, so a slow reader drops nothing it has received), "clock"
-    (reliable keep-last 10, volatile, like Gazebo's /clock), "diagnostics" (reliable, 10)."""
+    """rclpy QoSProfile: "data" (what the nodes publish on the state/command topics: reliable,
+    keep-last QOS_DEPTH, transient-local), "reader" (what the nodes subscribe with: reliable,
+    keep-last QOS_DEPTH, volatile: matches volatile and transient-local writers), "recorder"
+    (a logging reader of the data topics: volatile like "reader", deeper history, so a slow
+    reader drops nothing it has received), "clock" (reliable keep-last 10, volatile, like
+    Gazebo's /clock), "diagnostics" (reliable, 10, volatile)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    if kind in ("data", "recorder"):
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST,
-                          depth=QOS_DEPTH if kind == "data" else RECORDER_DEPTH,
+    if kind == "data":
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QOS_DEPTH,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    if kind in ("reader", "recorder"):
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                          depth=QOS_DEPTH if kind == "reader" else RECORDER_DEPTH,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
     if kind in ("clock", "diagnostics"):
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                           reliability=ReliabilityPolicy.RELIABLE,
@@ -86,6 +96,8 @@ def msg_class(topic_key: str):
 
 # ---------------------------------------------------------------------------- timing
 MODES = ("lockstep", "realtime")
+COMMAND_INPUTS = ("effort_command", "effort_controller", "both")
+SET_ACTIVE = "~/set_active"      # std_srvs/srv/SetBool service of both nodes
 
 
 def period_ns(rate_hz: float) -> int:
@@ -127,25 +139,48 @@ PARAMETERS = (
     Param("initial_dtheta", "double_array", [], ("plant",), "theta'(0) in rad/s, 2 values"),
     Param("initial_ddelta", "double_array", [], ("plant",), "delta'(0) in m/s, 4 values"),
     Param("state_timeout", "double", 1.0, ("plant",),
-          "s without an answer after which the plant re-publishes the current state"),
+          "lock-step: s without an answer after which the plant re-publishes the current state"),
     Param("min_subscribers", "int", 1, ("plant",),
           "the plant starts when each state topic has this many subscriptions (e.g. 2 = "
-          "controller + recorder)"),
+          "controller + recorder); lock-step also waits for the controller's command publisher, "
+          "real time does not (0 = start at once)"),
     Param("exit_at_end", "bool", True, ("plant",), "exit after `duration` (else idle until stopped)"),
-    Param("command_timeout", "double", 0.0, ("plant",),
-          "real-time mode: s without a fresh command after which zero torque is applied "
-          "(docs/hardware.md); 0 = hold the last command"),
+    Param("command_timeout", "double", 0.01, ("plant",),
+          "real-time mode: s without a fresh valid command after which zero torque is applied; "
+          "also the age (from its publication) beyond which a command answering a state is "
+          "stale (docs/hardware.md); > 0"),
+    Param("effort_limit", "double_array", [30.0, 10.0], ("plant",),
+          "|tau_i| clamped to these 2 values (N m, > 0; the simulated motors' rating, about "
+          "2-3x what the report's runs ask); [] = no limit"),
+    Param("command_input", "string", "effort_command", ("plant",),
+          "which command topic the plant obeys: effort_command (flexarm/effort_command, "
+          "stamped), effort_controller (effort_controller/commands, Float64MultiArray, "
+          "real-time only) or both"),
     Param("max_lag", "double", 0.002, ("plant",),
           "real-time mode: a tick more than this late (s; a stall of the machine) drops the lost "
           "wall time (simulated time slips behind the clock) instead of integrating the backlog "
           "with stale commands"),
-    Param("effort_limit", "double_array", [], ("plant",),
-          "|tau_i| clamped to these 2 values (N m); [] = no limit"),
+    Param("stale_periods", "int", 50, ("controller",),
+          "real-time mode: no new state for this many sample periods -> stop commanding (zero "
+          "torque once, then silence) until states come again"),
+    Param("resume_samples", "int", 10, ("controller",),
+          "real-time mode: consecutive valid states after a self-resetting stop (stale, "
+          "non-finite, stamps backwards) before commanding resumes"),
+    Param("v_max", "double", 10.0, ("controller",),
+          "|q'| (Euclidean norm of the 6 velocities, rad/s and m/s) above which the controller "
+          "stops, latched (the v_m of Satz 3.1)"),
+    Param("delta_bound", "double", 0.0, ("controller",),
+          "max |delta_ij| (m) above which the controller stops, latched (Eigenschaft 2.1); "
+          "0 = the robot file's delta_bound"),
+    Param("start_active", "bool", True, ("plant", "controller"),
+          "start active (plant: torque enabled; controller: commanding); else wait for "
+          "~/set_active (std_srvs/SetBool) true"),
     Param("sched_priority", "int", 0, _BOTH,
           "real-time mode: run the node's threads SCHED_FIFO at this priority (1..99; needs the "
           "permission); 0 = normal scheduling"),
-    Param("stats_file", "string", "", ("plant",),
-          "write timing statistics (latency, missed periods) as JSON here at the end"),
+    Param("stats_file", "string", "", _BOTH,
+          "write the run's statistics (plant: timing, latency, missed periods, counters; "
+          "controller: counters, faults) as JSON here at the end"),
 )
 
 # parameters rclpy itself declares (never refused as unknown)

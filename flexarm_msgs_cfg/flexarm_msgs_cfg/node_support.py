@@ -66,10 +66,14 @@ class NodeParameters:
         self.params = {p.name: p for p in contract.parameters_of(which)}
         known = {p.name for p in contract.PARAMETERS} | set(contract.ROS_PARAMETERS)
         overrides = getattr(node, "_parameter_overrides", {}) or {}
-        for name, prm in overrides.items():
-            if name not in known and not name.startswith("qos_overrides."):
-                raise ParameterError(f"unknown parameter {name} = {_fmt(prm.value)} (known: "
-                                     f"{', '.join(sorted(p.name for p in contract.PARAMETERS))})")
+        # A name no flexarm node knows is most likely a typo, but a parameter file shared by
+        # several nodes (/**) may hold other nodes' parameters: warn, do not refuse.
+        unknown = [f"{n} = {_fmt(prm.value)}" for n, prm in overrides.items()
+                   if n not in known and not n.startswith("qos_overrides.")]
+        if unknown:
+            node.get_logger().warning(
+                f"ignoring unknown parameter(s): {', '.join(unknown)} (known: "
+                f"{', '.join(sorted(p.name for p in contract.PARAMETERS))})")
         for p in self.params.values():
             node.declare_parameter(p.name, p.default, ParameterDescriptor(
                 description=p.description, dynamic_typing=True, read_only=True))
@@ -215,10 +219,15 @@ class WaitLoop:
         self.subs.append((sub, handler))
         return sub
 
+    def refresh(self) -> None:
+        """Take the node's services anew at the next wait (after creating one)."""
+        self._services = None
+
     def spin_once(self, timeout_ns: int) -> None:
         """Wait up to ``timeout_ns`` (capped at MAX_WAIT_NS) and dispatch what is ready."""
         services = self._services
-        if services is None:     # the node's services (parameters, type description): fixed
+        if services is None:     # the node's services (parameters, type description,
+            # ~/set_active): fixed at the first wait (create services before it, or `refresh`)
             services = self._services = list(self.node.services)
         sizes = (len(self.subs), len(services))
         if sizes != self._sizes:
@@ -263,6 +272,51 @@ class WaitLoop:
             if left <= 0:
                 return
             self.spin_once(left)
+
+
+# ---------------------------------------------------------------------------- activation
+def set_active_service(node, on_request):
+    """The ``~/set_active`` service (std_srvs/srv/SetBool) of a flexarm node, served by
+    `WaitLoop.spin_once` between two messages (no executor, no thread).
+    ``on_request(active: bool) -> str`` applies the request and returns the message of the
+    response (success is always True: both requests are valid in every state)."""
+    from std_srvs.srv import SetBool
+
+    def callback(request, response):
+        try:
+            response.message = on_request(bool(request.data))
+            response.success = True
+        except Exception as exc:      # never let a service request kill the node
+            response.success, response.message = False, f"{type(exc).__name__}: {exc}"
+        return response
+    return node.create_service(SetBool, contract.SET_ACTIVE, callback)
+
+
+class RateMeter:
+    """Events per second between two `rate` calls (for /diagnostics)."""
+
+    def __init__(self, clock=time.monotonic_ns):
+        self.clock = clock
+        self.count = 0
+        self._last_count = 0
+        self._last_t = clock()
+
+    def rate(self) -> float:
+        now = self.clock()
+        dt = now - self._last_t
+        r = (self.count - self._last_count) * 1e9 / dt if dt > 0 else 0.0
+        self._last_count, self._last_t = self.count, now
+        return round(r, 1)
+
+
+def write_json(path: str, data: dict, who: str) -> None:
+    """Write a stats file; a failure is one line on stderr, never an exception."""
+    import json
+    try:
+        with open(path, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=1, default=str)
+    except OSError as exc:
+        print(f"{who}: cannot write stats_file {path!r}: {exc}", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------- scheduling

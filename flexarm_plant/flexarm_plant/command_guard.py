@@ -4,19 +4,28 @@ ROS-free, so the simulated plant and any hardware driver in Python share it, and
 without DDS. ros2_control's effort controller holds the last command forever when commands stop;
 this guard does not:
 
-- a command is *rejected* (counted by reason, never applied) when its names are not the joints',
-  its length is wrong, a value is not finite, or it is *stale*: older than the newest accepted
-  command, or (real-time) older than ``command_timeout`` against the state it should answer;
-- an accepted command is *clamped* to ``effort_limit`` per joint (counted);
+- a command is *rejected* (counted by reason, never applied) when it cannot be decoded
+  (``malformed``: the node reports that with `reject`), its names are not the joints'
+  (``names``), its length is wrong (``length``), a value is not finite (``nonfinite``), or it is
+  *stale* (``stale``): older than the newest accepted command, or (real-time) answering a state
+  published more than ``command_timeout`` ago, or (with ``track_samples``) answering a stamp
+  this driver never published (a replayed history, another run, garbage);
+- an accepted command is *clamped* to ``effort_limit`` per joint (counted once per command);
 - without a fresh accepted command for ``command_timeout`` the torque is zero (each entry into
-  that state is counted as a timeout).
+  that state is counted as a timeout; before the first command it is zero too, not counted).
+
+Time: every ``now_ns`` is the guard's clock (any monotonic ns clock of the driver; the simulated
+plant passes monotonic time minus the wall time it slipped in machine stalls). Stamps are the
+state stamps (ROS time); an unstamped input (Float64MultiArray) is judged by arrival: the driver
+offers it with ``names=None`` and the stamp of the newest state it published.
 """
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
-REASONS = ("nonfinite", "length", "names", "stale")
+REASONS = ("nonfinite", "length", "names", "stale", "malformed")
 
 
 @dataclass
@@ -24,6 +33,8 @@ class CommandGuard:
     joint_names: tuple
     effort_limit: tuple                  # N m per joint, > 0 (inf: no limit)
     command_timeout_ns: int              # real-time: no fresh command for this long -> zero torque
+    track_samples: bool = False          # stamped commands must answer a recent `sample`
+    max_samples: int = 4096              # samples remembered (bounded memory)
     rejected: dict = field(default_factory=lambda: dict.fromkeys(REASONS, 0))
     accepted: int = 0
     clamped: int = 0
@@ -33,6 +44,7 @@ class CommandGuard:
     _stamp_ns: int = -1                  # stamp of the newest accepted command
     _received_ns: int = -1               # when it was accepted (the guard's clock)
     _timed_out: bool = True
+    _samples: OrderedDict = field(default_factory=OrderedDict)   # stamp -> published at
 
     def __post_init__(self):
         if len(self.effort_limit) != len(self.joint_names):
@@ -44,45 +56,81 @@ class CommandGuard:
         if not self.command_timeout_ns > 0:
             raise ValueError(f"command_timeout: must be > 0, got {self.command_timeout_ns} ns")
         self._tau = [0.0] * len(self.joint_names)
+        self._index = {n: i for i, n in enumerate(self.joint_names)}
 
     @property
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
-    def _reject(self, reason: str, detail: str) -> tuple[bool, str]:
+    @property
+    def stamp_ns(self) -> int:
+        """Stamp of the newest accepted command (-1: none yet)."""
+        return self._stamp_ns
+
+    def reject(self, reason: str, detail: str) -> tuple[bool, str]:
+        """Count a rejection (also for what the node could not decode: ``malformed``)."""
         self.rejected[reason] += 1
         self.last_reason = f"{reason}: {detail}"
         return False, self.last_reason
+
+    _reject = reject
+
+    def sample(self, stamp_ns: int, now_ns: int) -> None:
+        """Register a published state sample: stamped commands may answer it until
+        ``command_timeout`` after ``now_ns`` (with ``track_samples``)."""
+        self._samples[stamp_ns] = now_ns
+        if len(self._samples) > self.max_samples:
+            self._samples.popitem(last=False)
+
+    def validate(self, names, effort) -> tuple[bool, str, list]:
+        """Structure, finiteness and clamping only (no time; no state change but the counters):
+        (ok, reason, tau in joint order, clamped to effort_limit)."""
+        n = len(self.joint_names)
+        if names is not None and tuple(names) != tuple(self.joint_names):
+            if len(set(names)) != len(names) or sorted(names) != sorted(self.joint_names):
+                return (*self.reject("names", f"got {list(names)}, expected "
+                                               f"{list(self.joint_names)}"), [])
+            if len(effort) != n:
+                return (*self.reject("length", f"{len(effort)} efforts for {n} joints"), [])
+            pos = {nm: i for i, nm in enumerate(names)}
+            effort = [effort[pos[j]] for j in self.joint_names]   # any order, by name
+        if len(effort) != n:
+            return (*self.reject("length", f"{len(effort)} efforts for {n} joints"), [])
+        for i, v in enumerate(effort):
+            if not math.isfinite(v):
+                return (*self.reject("nonfinite", f"effort[{i}] = {v!r}"), [])
+        tau = []
+        clamped = False
+        for v, lim in zip(effort, self.effort_limit):
+            c = min(max(float(v), -lim), lim)
+            clamped |= c != v
+            tau.append(c)
+        if clamped:
+            self.clamped += 1
+        return True, "", tau
 
     def offer(self, names, effort, stamp_ns: int, now_ns: int,
               state_stamp_ns: int | None = None) -> tuple[bool, str]:
         """Validate a command; returns (accepted, reason). ``names`` may be None for an unnamed
         input (Float64MultiArray), which is then taken in joint order."""
-        n = len(self.joint_names)
-        if names is not None and tuple(names) != tuple(self.joint_names):
-            if sorted(names) != sorted(self.joint_names):
-                return self._reject("names", f"got {list(names)}, expected {list(self.joint_names)}")
-            order = [list(names).index(j) for j in self.joint_names]   # any order, by name
-            if len(effort) != n:
-                return self._reject("length", f"{len(effort)} efforts for {n} joints")
-            effort = [effort[i] for i in order]
-        if len(effort) != n:
-            return self._reject("length", f"{len(effort)} efforts for {n} joints")
-        for i, v in enumerate(effort):
-            if not math.isfinite(v):
-                return self._reject("nonfinite", f"effort[{i}] = {v!r}")
+        ok, why, tau = self.validate(names, effort)
+        if not ok:
+            return False, why
         if stamp_ns < self._stamp_ns:
-            return self._reject("stale", f"stamp {stamp_ns} ns older than the last accepted "
-                                         f"{self._stamp_ns} ns")
+            return self.reject("stale", f"stamp {stamp_ns} ns older than the last accepted "
+                                        f"{self._stamp_ns} ns")
         if state_stamp_ns is not None and state_stamp_ns - stamp_ns > self.command_timeout_ns:
-            return self._reject("stale", f"answers a state {(state_stamp_ns - stamp_ns) / 1e6:.3f} "
-                                         "ms old, beyond command_timeout")
-        tau = []
-        for v, lim in zip(effort, self.effort_limit):
-            c = min(max(v, -lim), lim)
-            if c != v:
-                self.clamped += 1
-            tau.append(float(c))
+            return self.reject("stale", f"answers a state {(state_stamp_ns - stamp_ns) / 1e6:.3f} "
+                                        "ms old, beyond command_timeout")
+        if self.track_samples and names is not None:
+            published = self._samples.get(stamp_ns)
+            if published is None:
+                return self.reject("stale", f"stamp {stamp_ns} ns is no state this driver "
+                                            "published recently")
+            if now_ns - published > self.command_timeout_ns:
+                return self.reject("stale", f"answers a state published "
+                                            f"{(now_ns - published) / 1e6:.3f} ms ago, beyond "
+                                            "command_timeout")
         self._tau = tau
         self._stamp_ns, self._received_ns = stamp_ns, now_ns
         self._timed_out = False
@@ -97,6 +145,19 @@ class CommandGuard:
                 self._timed_out = True
             return [0.0] * len(self.joint_names), False
         return list(self._tau), True
+
+    @property
+    def in_timeout(self) -> bool:
+        """True while zero torque is applied for want of a fresh command (as of the last
+        `torque` call)."""
+        return self._timed_out
+
+    def drop_command(self) -> None:
+        """Forget the command in force (torque disabled, re-enabled): zero until a fresh one.
+        The newest accepted stamp is kept (older commands stay stale)."""
+        self._received_ns = -1
+        self._timed_out = True
+        self._tau = [0.0] * len(self.joint_names)
 
     def counters(self) -> dict:
         """For /diagnostics."""

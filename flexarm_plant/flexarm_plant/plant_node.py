@@ -1,14 +1,21 @@
-"""ROS 2 node ``flexarm_plant``: the simulated arm, a thin shell around `Plant.step`.
+"""ROS 2 node ``flexarm_plant``: the simulated arm, a thin shell around `Plant.step`, and a
+driver of the hardware contract (docs/hardware.md): what a real arm's driver must do with
+commands, this node does too (`CommandGuard`).
 
 Publishes (topic names of flexarm_msgs_cfg.contract, all remappable):
   joint_states              joint1, joint2: position theta, velocity theta', effort = the torque
                             applied over the control period that ENDS at this sample (zero at
-                            the first sample; in real-time mode the command actually held)
+                            the first sample; in real-time mode the torque actually applied,
+                            after effort_limit, command timeout and deactivation)
   flexarm/elastic_states    link1_mode1 ... link2_mode2: position delta, velocity delta'
   /clock                    simulation time (lock-step mode only)
-  /diagnostics              health, ~1 Hz
-Subscribes:
-  flexarm/effort_command    JointState joint1, joint2: effort tau, header.stamp = the state's
+  /diagnostics              health and counters, ~1 Hz
+Subscribes (parameter ``command_input``; reliable, volatile):
+  flexarm/effort_command       JointState joint1, joint2: effort tau, header.stamp = the state's
+  effort_controller/commands   Float64MultiArray [tau1, tau2] (real time; judged by arrival)
+Service:
+  ~/set_active              std_srvs/SetBool: false = torque disabled (zero torque, states go on),
+                            true = enabled again (zero until a fresh valid command)
 
 Timing modes (parameter ``mode``):
   lockstep   deterministic. For k = 0, 1, ...: publish the state x_k stamped t_k = k * period_ns
@@ -16,32 +23,37 @@ Timing modes (parameter ``mode``):
              (re-publishing x_k every ``state_timeout`` s while none comes), integrate one period
              with it. The result does not depend on machine load; it equals
              flexarm_tools.simulation.simulate to the bit.
-  realtime   the period is integrated on the wall clock (absolute monotonic deadlines), with
-             the latest command held (zero-order hold); stamps are ROS (system) time. The first
-             state is handshaken like in lock-step, then the schedule starts. Latency (state
-             stamp to command receipt) and missed periods (no fresh command) are measured and
-             written to ``stats_file``.
+  realtime   the arm runs on the wall clock from the start, with or without a controller
+             (absolute monotonic deadlines; zero-order hold of the latest valid command; zero
+             torque without a fresh one for ``command_timeout``). Sample k is stamped with the
+             ROS time of its tick (the instant the simulated sample is taken). Latency (tick to
+             command receipt) and missed periods (no fresh command) are measured and written to
+             ``stats_file``.
 """
 from __future__ import annotations
 
 import gc
-import json
 import math
 import sys
 import time
+from collections import OrderedDict
 
 import numpy as np
 
 from flexarm_msgs_cfg import cdr, contract
-from flexarm_msgs_cfg.node_support import (STOP, NodeParameters, WaitLoop, diagnostic_array,
-                                           fine_timer_slack, finish_publishers,
-                                           realtime_scheduling, run_main,
-                                           scenario_from_parameters)
+from flexarm_msgs_cfg.node_support import (STOP, NodeParameters, RateMeter, WaitLoop,
+                                           check_vector, diagnostic_array, fine_timer_slack,
+                                           finish_publishers, realtime_scheduling, run_main,
+                                           scenario_from_parameters, set_active_service,
+                                           write_json)
+from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES, N
+from flexarm_plant.command_guard import CommandGuard
 from flexarm_plant.plant import Plant, PlantError
 
 DIAG_PERIOD_NS = 1_000_000_000
 RING = 4096                      # real-time: samples whose answer is still awaited
+WARN_PERIOD_S = 2.0              # at most one log line per kind of event per this many s
 
 
 class Histogram:
@@ -87,32 +99,34 @@ class PlantNode:
         self.log = self.node.get_logger()
         p = NodeParameters(self.node, "plant")
         self.scenario, self.mode = scenario_from_parameters(p)
+        realtime = self.mode == "realtime"
         self.state_timeout = p.get("state_timeout")
         if not self.state_timeout > 0:
-            from flexarm_msgs_cfg.params import ParameterError
             raise ParameterError(f"parameter state_timeout = {self.state_timeout!r}: must be > 0")
         self.min_subscribers = p.get("min_subscribers")
-        if self.min_subscribers < 1:
-            from flexarm_msgs_cfg.params import ParameterError
+        if self.min_subscribers < (0 if realtime else 1):
             raise ParameterError(f"parameter min_subscribers = {self.min_subscribers!r}: must "
-                                 "be >= 1")
+                                 f"be >= {0 if realtime else 1}")
         self.exit_at_end = p.get("exit_at_end")
         self.sched_priority = p.get("sched_priority")
         self.command_timeout = p.get("command_timeout")
+        if not self.command_timeout > 0:
+            raise ParameterError(f"parameter command_timeout = {self.command_timeout!r}: must "
+                                 "be > 0 (s)")
         self.max_lag = p.get("max_lag")
         if not self.max_lag > 0:
-            from flexarm_msgs_cfg.params import ParameterError
             raise ParameterError(f"parameter max_lag = {self.max_lag!r}: must be > 0")
-        if self.command_timeout < 0:
-            from flexarm_msgs_cfg.params import ParameterError
-            raise ParameterError(f"parameter command_timeout = {self.command_timeout!r}: must be "
-                                 ">= 0 (0 = hold the last command)")
         lim = p.get("effort_limit")
-        if lim:
-            from flexarm_msgs_cfg.node_support import check_vector
-            self.effort_limit = np.array(check_vector("effort_limit", lim, 2, positive=True))
-        else:
-            self.effort_limit = None
+        limits = check_vector("effort_limit", lim, 2, positive=True) if lim else (math.inf,) * 2
+        self.effort_limit = limits
+        self.command_input = p.get("command_input")
+        if self.command_input not in contract.COMMAND_INPUTS:
+            raise ParameterError(f"parameter command_input = {self.command_input!r}: not one of "
+                                 f"{list(contract.COMMAND_INPUTS)}")
+        if self.command_input == "effort_controller" and not realtime:
+            raise ParameterError("parameter command_input = 'effort_controller': lock-step needs "
+                                 "the stamped flexarm/effort_command (effort_command or both)")
+        self.active = p.get("start_active")
         self.stats_file = p.get("stats_file")
 
         sc = self.scenario
@@ -123,12 +137,15 @@ class PlantNode:
         self.plant = Plant(sc.plant_model(), sc.max_substep)
         self.x = np.ascontiguousarray(sc.x0, float).copy()
         self.plant.step(self.x, np.zeros(2), self.dt)     # compile / load the kernels now
+        self.guard = CommandGuard(tuple(JOINT_NAMES), tuple(limits),
+                                  int(round(self.command_timeout * 1e9)), track_samples=realtime)
 
         # messages
         self.js_codec = cdr.JointStateCodec(JOINT_NAMES, contract.TOPICS["joint_states"].fields)
         self.es_codec = cdr.JointStateCodec(MODE_NAMES, contract.TOPICS["elastic_states"].fields)
         self.cmd_codec = cdr.JointStateCodec(JOINT_NAMES, ("effort",))
         data_qos = contract.qos("data")
+        reader_qos = contract.qos("reader")
         n = self.node
         self.pub_js = n.create_publisher(contract.msg_class("joint_states"), contract.JOINT_STATES,
                                          data_qos)
@@ -140,72 +157,129 @@ class PlantNode:
         self.pub_diag = n.create_publisher(contract.msg_class("diagnostics"), contract.DIAGNOSTICS,
                                            contract.qos("diagnostics"))
         self.loop = WaitLoop(n)
-        self.sub_cmd = self.loop.subscribe("effort_command", contract.EFFORT_COMMAND, data_qos,
-                                           self._on_command)
-        # command bookkeeping: the command answering the awaited stamp, the latest one
+        self.sub_cmd = self.sub_arr = None
+        if self.command_input in ("effort_command", "both"):
+            self.sub_cmd = self.loop.subscribe("effort_command", contract.EFFORT_COMMAND,
+                                               reader_qos, self._on_command)
+        if self.command_input in ("effort_controller", "both"):
+            self.sub_arr = self.loop.subscribe("effort_controller_commands",
+                                               contract.EFFORT_CONTROLLER_COMMANDS, reader_qos,
+                                               self._on_array)
+        self.srv_active = set_active_service(n, self._set_active)
+        # command bookkeeping
         self.t_created_ns = time.time_ns()
-        self.awaited = None              # stamp (ns) whose answer we wait for
+        self.awaited = None              # lock-step: stamp (ns) whose answer we wait for
         self.answer = None               # tau for `awaited`, when it came
         self.answer_mono = 0
-        self.latest_tau = np.zeros(2)    # zero-order hold (real-time)
-        self.latest_stamp = None
-        self.rejected = 0
-        self.counts = {"rejected_nonfinite": 0, "rejected_length": 0, "rejected_names": 0,
-                       "rejected_stale": 0, "clamped_commands": 0, "command_timeouts": 0}
-        self.latest_mono = 0
-        self.stale = 0
+        self.received = {"effort_command": 0, "effort_controller_commands": 0}
+        self.ignored = 0                 # lock-step: valid commands answering no awaited stamp
+        self.ignored_inactive = 0        # valid commands while the torque is disabled
+        self.activations = self.deactivations = 0
+        self.published = 0               # joint_states (= elastic_states) messages published
         self.republished = 0
+        self.last_stamp = 0              # stamp of the newest published sample
+        self.slipped_ns = 0              # real time: wall time dropped in machine stalls
+        self.lat_pending = OrderedDict()  # real time: stamp -> (tick, publication) monotonic ns
+        self.lat = self.lat_pub = None
+        self.missed = 0
         self.k = 0
         self.error = ""
         self._next_diag = 0
-        self._warned = 0.0
+        self._warned = {}
+        self._sample_rate = RateMeter()
+        self._command_rate = RateMeter()
         self._diagnostics(message="starting", force=True)   # (also imports the message types now)
+
+    # ----------------------------------------------------------------------- helpers
+    def _gclock(self) -> int:
+        """The guard's clock: monotonic time minus the wall time slipped in machine stalls (a
+        stall of the whole machine stalls the simulated arm too: its commands did not age)."""
+        return time.monotonic_ns() - self.slipped_ns
+
+    def _warn(self, kind: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self._warned.get(kind, -1e9) > WARN_PERIOD_S:
+            self._warned[kind] = now
+            self.log.warning(text)
+
+    def _set_active(self, active: bool) -> str:
+        self._next_diag = 0              # report the change at once
+        if active == self.active:
+            return f"already {'active' if active else 'inactive'}"
+        self.active = active
+        if active:
+            self.activations += 1
+            self.guard.drop_command()    # nothing from before counts: zero until a fresh one
+            self.log.info("activated (~/set_active): torque enabled, zero until a fresh command")
+            return "active: torque enabled (zero until a fresh valid command)"
+        self.deactivations += 1
+        self.log.warning("deactivated (~/set_active): torque disabled, zero torque applied")
+        return "inactive: torque disabled (zero torque; states are still published)"
 
     # ----------------------------------------------------------------------- messages in
     def _on_command(self, data: bytes, info: dict) -> None:
+        """flexarm/effort_command (JointState): decode, validate, apply (never raises)."""
         recv = time.monotonic_ns()
-        try:
+        self.received["effort_command"] += 1
+        if self.cmd_codec.is_own_layout(data):
             stamp, f = self.cmd_codec.decode(data)
-        except cdr.CdrError as exc:
-            why = str(exc)
-            kind = "names" if ("lack" in why or "duplicate" in why) else "length"
-            self._reject(kind, f"effort command rejected: {why}")
-            return
-        tau = f["effort"]
-        if not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
-            self._reject("nonfinite", f"effort command rejected: non-finite effort {tau.tolist()}")
-            return
-        # a command published before this plant existed answers an earlier run (transient-local)
-        if info.get("source_timestamp", self.t_created_ns) < self.t_created_ns:
-            self.counts["rejected_stale"] += 1
-            return
-        if self.effort_limit is not None and np.any(np.abs(tau) > self.effort_limit):
-            tau = np.clip(tau, -self.effort_limit, self.effort_limit)
-            self.counts["clamped_commands"] += 1
-        if stamp == self.awaited and self.answer is None:
-            self.answer = np.array(tau)
-            self.answer_mono = recv
-        elif self.mode == "lockstep":
-            self.stale += 1           # a repeated answer to an earlier state: ignored
-        if self.mode == "realtime":
-            if self.latest_stamp is not None and stamp < self.latest_stamp:
-                self.counts["rejected_stale"] += 1        # older than the one in force
+            names, effort = self.guard.joint_names, f["effort"].tolist()
+        else:
+            try:
+                rec = cdr.decode_joint_state(data)
+            except cdr.CdrError as exc:
+                self._warn("malformed", f"effort command rejected: "
+                                        f"{self.guard.reject('malformed', str(exc))[1]}")
                 return
-            self.latest_tau = np.array(tau)
-            self.latest_stamp = stamp
-            self.latest_mono = recv
-            self._on_rt_command(stamp, recv)
+            stamp, names, effort = rec.stamp_ns, rec.names, rec.effort.tolist()
+        self._take(names, effort, stamp, recv, info)
 
-    def _on_rt_command(self, stamp, recv):  # replaced in real-time mode
-        pass
+    def _on_array(self, data: bytes, info: dict) -> None:
+        """effort_controller/commands (Float64MultiArray): judged by arrival time."""
+        recv = time.monotonic_ns()
+        self.received["effort_controller_commands"] += 1
+        try:
+            _dims, _off, values = cdr.decode_float64_multiarray(data)
+        except cdr.CdrError as exc:
+            self._warn("malformed", f"effort array rejected: "
+                                    f"{self.guard.reject('malformed', str(exc))[1]}")
+            return
+        self._take(None, values.tolist(), None, recv, info)
 
-    def _reject(self, kind: str, why: str) -> None:
-        self.rejected += 1
-        self.counts[f"rejected_{kind}"] += 1
-        now = time.monotonic()
-        if now - self._warned > 2.0:
-            self.log.warning(why)
-            self._warned = now
+    def _take(self, names, effort, stamp, recv, info) -> None:
+        g = self.guard
+        if self.mode == "lockstep" or not self.active:
+            ok, why, tau = g.validate(names, effort)
+            if not ok:
+                self._warn(why.split(":")[0], f"effort command rejected: {why}")
+                return
+            if self.mode == "realtime":         # torque disabled: valid, but not applied
+                self.ignored_inactive += 1
+                return
+            if stamp is None:                   # an array cannot answer a lock-step sample
+                self.ignored += 1
+                return
+            # a command published before this plant existed answers an earlier run
+            if info.get("source_timestamp", self.t_created_ns) < self.t_created_ns:
+                g.reject("stale", "published before this plant started")
+                return
+            if stamp == self.awaited and self.answer is None:
+                self.answer = np.array(tau)
+                self.answer_mono = recv
+            else:
+                self.ignored += 1               # a repeated answer to an earlier state
+            return
+        ok, why = g.offer(names, effort, self.last_stamp if stamp is None else stamp,
+                          recv - self.slipped_ns)
+        if not ok:
+            self._warn(why.split(":")[0], f"effort command rejected: {why}")
+            return
+        self._command_rate.count += 1
+        if stamp is not None:
+            t = self.lat_pending.pop(stamp, None)
+            if t is not None:
+                self.lat.add(recv - t[0])
+                self.lat_pub.add(recv - t[1])
 
     # ----------------------------------------------------------------------- messages out
     def _publish_state(self, stamp_ns: int, tau_applied) -> None:
@@ -215,40 +289,92 @@ class PlantNode:
         self.pub_es.publish(self.es_codec.encode(stamp_ns, position=x[2:N], velocity=x[N + 2:]))
         if self.pub_clock is not None:
             self.pub_clock.publish(cdr.encode_clock(stamp_ns))
+        self.published += 1
+        self._sample_rate.count += 1
+        self.last_stamp = stamp_ns
 
-    def _diagnostics(self, level=0, message="running", force=False, **extra) -> None:
+    def counters(self) -> dict:
+        g = self.guard
+        d = {"published_states": self.published, "republished_states": self.republished,
+             "commands_received": sum(self.received.values()),
+             "commands_received_effort_command": self.received["effort_command"],
+             "commands_received_effort_controller": self.received["effort_controller_commands"]}
+        d.update(g.counters())
+        d.update(ignored_commands=self.ignored, ignored_inactive=self.ignored_inactive,
+                 torque_enabled=self.active, in_timeout=bool(self.mode == "realtime"
+                                                             and g.in_timeout),
+                 activations=self.activations, deactivations=self.deactivations)
+        return d
+
+    def _status(self) -> tuple[int, str]:
+        if self.error:
+            return 2, self.error
+        if not self.active:
+            return 1, "inactive: torque disabled (~/set_active)"
+        if self.mode == "realtime" and self.k > 0 and self.guard.in_timeout:
+            if not self.guard.accepted:
+                return 1, "zero torque: no valid command yet"
+            return 1, f"command timeout: zero torque (no valid command for > " \
+                      f"{self.command_timeout:g} s)"
+        return 0, "running"
+
+    def _diagnostics(self, level=None, message=None, force=False, **extra) -> None:
         now = time.monotonic_ns()
         if not force and now < self._next_diag:
             return
         self._next_diag = now + DIAG_PERIOD_NS
+        lv, msg = self._status()
+        if message is not None and (level or 0) >= lv:
+            lv, msg = max(lv, level or 0), message
         vals = {"mode": self.mode, "scenario": self.scenario.name, "rate_hz": self.rate,
+                "command_input": self.command_input, "command_timeout_s": self.command_timeout,
+                "effort_limit": list(self.effort_limit),
                 "sample": self.k, "samples": self.nsteps, "sim_time_s": self.k * self.dt,
-                "rejected_commands": self.rejected, **self.counts, "torque_enabled": True,
-                "republished_states": self.republished}
+                "state_rate_hz": self._sample_rate.rate(),
+                "command_rate_hz": self._command_rate.rate(), **self.counters()}
+        if self.mode == "realtime":
+            vals.update(missed_periods=self.missed, rebases=getattr(self, "rebases", 0),
+                        slipped_s=self.slipped_ns * 1e-9)
+            if self.lat is not None and self.lat.n:
+                vals.update(latency_mean_ms=round(self.lat.total / self.lat.n * 1e-6, 4),
+                            latency_max_ms=round(self.lat.max * 1e-6, 4))
         vals.update(extra)
         stamp = self.k * self.dt_ns if self.mode == "lockstep" else time.time_ns()
-        self.pub_diag.publish(diagnostic_array(self.node, stamp, level, message, vals))
+        self.pub_diag.publish(diagnostic_array(self.node, stamp, lv, msg, vals))
 
     # ----------------------------------------------------------------------- start-up
     def wait_for_peer(self) -> bool:
-        """Until the controller's command publisher and min_subscribers readers of each state
-        topic are matched (either start order works)."""
+        """Lock-step: until the controller's command publisher and min_subscribers readers of
+        each state topic are matched (either start order works). Real time: until
+        min_subscribers readers are matched; the controller is not waited for."""
         t0 = time.monotonic()
         said = False
+        lockstep = self.mode == "lockstep"
         while not STOP.stopped:
-            if (self.sub_cmd.get_publisher_count() >= 1
+            if ((not lockstep or self.sub_cmd.get_publisher_count() >= 1)
                     and self.pub_js.get_subscription_count() >= self.min_subscribers
                     and self.pub_es.get_subscription_count() >= self.min_subscribers):
-                self.log.info(f"peer matched after {time.monotonic() - t0:.2f} s; starting "
+                self.log.info(f"{'peer' if lockstep else 'readers'} matched after "
+                              f"{time.monotonic() - t0:.2f} s; starting "
                               f"{self.mode} run: {self.scenario.name}, {self.rate:g} Hz, "
-                              f"{self.nsteps} samples ({self.scenario.duration:g} s)")
+                              f"{self.nsteps} samples ({self.scenario.duration:g} s)"
+                              + ("" if lockstep else f"; commands from {self.command_input}, "
+                                 f"zero torque without a valid one for "
+                                 f"{self.command_timeout:g} s"))
                 return True
             if not said and time.monotonic() - t0 > 2.0:
-                self.log.info(f"waiting for the controller on {self.sub_cmd.topic_name} "
-                              f"(and {self.min_subscribers} subscriber(s) of "
-                              f"{self.pub_js.topic_name}, {self.pub_es.topic_name})")
+                if lockstep:
+                    self.log.info(f"waiting for the controller on {self.sub_cmd.topic_name} "
+                                  f"(and {self.min_subscribers} subscriber(s) of "
+                                  f"{self.pub_js.topic_name}, {self.pub_es.topic_name})")
+                else:
+                    self.log.info(f"waiting for {self.min_subscribers} subscriber(s) of "
+                                  f"{self.pub_js.topic_name} and {self.pub_es.topic_name} "
+                                  "(real time: not waiting for the controller; "
+                                  "min_subscribers:=0 starts at once)")
                 said = True
-            self._diagnostics(message="waiting for the controller")
+            self._diagnostics(message="waiting for the controller" if lockstep else
+                              "waiting for subscribers", level=0)
             self.loop.spin_once(20_000_000)
         return False
 
@@ -270,11 +396,13 @@ class PlantNode:
                 self._diagnostics(level=1, message="waiting for a command")
                 continue
             self.loop.spin_once(deadline - now)
+            self._diagnostics()
         return True
 
     # ----------------------------------------------------------------------- lock-step
     def run_lockstep(self) -> None:
         tau_applied = np.zeros(2)
+        zero = np.zeros(2)
         clock = time.perf_counter_ns
         t_pub = t_wait = t_step = 0          # where the wall time goes (ns, summed)
         for k in range(self.nsteps):
@@ -291,7 +419,7 @@ class PlantNode:
             t_wait += c2 - c1
             if k == self.nsteps - 1:
                 break
-            tau = self.answer
+            tau = self.answer if self.active else zero
             try:
                 self.x = self.plant.step(self.x, tau, self.dt)
             except PlantError as exc:
@@ -309,87 +437,80 @@ class PlantNode:
     def run_realtime(self) -> None:
         n = self.nsteps
         period = self.dt_ns
-        lat = Histogram()                 # state stamp (scheduled tick) -> command receipt
-        lat_pub = Histogram()             # actual publication -> command receipt
+        self.lat = lat = Histogram()      # tick of the state -> command receipt
+        self.lat_pub = lat_pub = Histogram()   # actual publication -> command receipt
         wake = Histogram()                # tick lateness (wake-up after the deadline)
         work = Histogram()                # integrate + publish time of a tick
         self.rt_hist = lat
-        ring = RING
-        ring_k = np.full(ring, -1, dtype=np.int64)     # sample held in the slot
-        ring_sched = np.zeros(ring, dtype=np.int64)    # its scheduled time (monotonic ns)
-        ring_pub = np.zeros(ring, dtype=np.int64)      # its publication time
-        stamp0 = self.node.get_clock().now().nanoseconds
-
-        def on_rt(stamp, recv):
-            j, rem = divmod(stamp - stamp0, period)
-            if rem == 0 and j >= 1 and ring_k[j % ring] == j:
-                ring_k[j % ring] = -1     # the first answer only
-                lat.add(recv - ring_sched[j % ring])
-                lat_pub.add(recv - ring_pub[j % ring])
-        self._on_rt_command = on_rt
-
-        # sample 0: handshake (published until answered), then the schedule starts
-        tau_applied = np.zeros(2)
-        self.k = 0
-        self.awaited, self.answer = stamp0, None
-        self._publish_state(stamp0, tau_applied)
-        if not self._await_answer(stamp0, tau_applied):
-            return
-        base = self.answer_mono          # tick k at base + k * period (monotonic)
-        self.missed = 0
+        guard = self.guard
+        ros_clock = self.node.get_clock()
+        pending = self.lat_pending
         late = 0
-        timeout_ns = int(self.command_timeout * 1e9)
         max_lag_ns = int(self.max_lag * 1e9)
-        self.slipped_ns = 0
         self.rebases = 0
-        in_timeout = False
-        zero = np.zeros(2)
-        for k in range(1, n):
+        zero = [0.0, 0.0]
+        tau_applied = zero
+        prev_stamp = None
+        was_timeout = True
+        base = time.monotonic_ns()        # tick k at base + k * period (monotonic)
+        for k in range(n):
             deadline = base + k * period
-            self.loop.sleep_until(deadline)
+            if k:
+                self.loop.sleep_until(deadline)
             if STOP.stopped:
-                self.k = k
+                self.k = k                # samples 0 ... k - 1 published
                 break
             now = time.monotonic_ns()
-            wake.add(now - deadline)
-            if now - deadline > period:
-                late += 1
-            if now - deadline > max_lag_ns:
-                # a stall (the machine did not run us): drop the lost wall time instead of
-                # integrating the backlog with stale commands; simulated time slips behind
-                self.slipped_ns += now - deadline
-                self.rebases += 1
-                base += now - deadline
-                deadline = now
-            if self.latest_stamp != stamp0 + (k - 1) * period:
-                self.missed += 1          # no fresh answer to sample k - 1: the old one held
-            tau = self.latest_tau
-            if timeout_ns and now - self.latest_mono > timeout_ns:
-                if not in_timeout:
-                    in_timeout = True
-                    self.counts["command_timeouts"] += 1
-                tau = zero
-            else:
-                in_timeout = False
-            try:
-                self.x = self.plant.step(self.x, tau, self.dt)
-            except PlantError as exc:
-                self.error = f"plant stopped at t = {(k - 1) * self.dt:.6f} s: {exc}"
-                self.k = k
-                break
-            tau_applied = tau
+            if k:
+                wake.add(now - deadline)
+                if now - deadline > period:
+                    late += 1
+                if now - deadline > max_lag_ns:
+                    # a stall (the machine did not run us): drop the lost wall time instead of
+                    # integrating the backlog with stale commands; simulated time slips behind
+                    self.slipped_ns += now - deadline
+                    self.rebases += 1
+                    base += now - deadline
+                    deadline = now
+                if guard.stamp_ns != prev_stamp:
+                    self.missed += 1      # no fresh answer to sample k - 1: the old one held
+                if self.active:
+                    tau, _fresh = guard.torque(now - self.slipped_ns)
+                    if guard.in_timeout != was_timeout:
+                        was_timeout = guard.in_timeout
+                        if was_timeout:
+                            self._warn("timeout", f"no valid command for > "
+                                                  f"{self.command_timeout:g} s: zero torque "
+                                                  f"(timeouts: {guard.timeouts})")
+                            self._next_diag = 0
+                else:
+                    tau = zero
+                try:
+                    self.x = self.plant.step(self.x, tau, self.dt)
+                except PlantError as exc:
+                    self.error = f"plant stopped at t = {(k - 1) * self.dt:.6f} s: {exc}"
+                    self.k = k
+                    break
+                tau_applied = tau
             self.k = k
-            slot = k % ring
-            ring_k[slot], ring_sched[slot], ring_pub[slot] = k, deadline, time.monotonic_ns()
-            self._publish_state(stamp0 + k * period, tau_applied)
-            self._diagnostics(missed_periods=self.missed,
-                              latency_mean_ms=round(lat.total / max(lat.n, 1) * 1e-6, 4),
-                              latency_max_ms=round(lat.max * 1e-6, 4))
+            # the stamp: the ROS time of this tick's deadline (the instant the simulated sample
+            # is taken), from the ROS clock now; strictly increasing
+            m = time.monotonic_ns()
+            stamp = ros_clock.now().nanoseconds - (m - deadline)
+            if prev_stamp is not None and stamp <= prev_stamp:
+                stamp = prev_stamp + 1
+            guard.sample(stamp, m - self.slipped_ns)
+            pending[stamp] = (deadline, m)
+            if len(pending) > RING:
+                pending.popitem(last=False)
+            self._publish_state(stamp, tau_applied)
+            prev_stamp = stamp
+            self._diagnostics()
             work.add(time.monotonic_ns() - now)
         else:
             self.k = n
             self.loop.sleep_until(base + n * period)    # the answer to the last sample
-        done = max(self.k - 1, 0)          # periods integrated
+        done = max(self.k - 1, 0)         # periods integrated
         self.stats = {
             "mode": "realtime", "scenario": self.scenario.name, "rate_hz": self.rate,
             "samples": int(self.k), "periods": int(done), "missed_periods": int(self.missed),
@@ -400,7 +521,6 @@ class PlantNode:
             "latency_from_publish_ms": lat_pub.summary(),
             "wakeup_lateness_ms": wake.summary(),
             "tick_work_ms": work.summary(),
-            "rejected_commands": self.rejected, **self.counts,
         }
 
     # ----------------------------------------------------------------------- run
@@ -426,14 +546,13 @@ class PlantNode:
             self.stats = {"mode": "lockstep", "scenario": self.scenario.name, "rate_hz": self.rate,
                           "samples": int(self.k), "wall_time_s": wall,
                           "steps_per_s": self.k / wall if wall > 0 else float("nan"),
-                          "republished_states": self.republished,
-                          "rejected_commands": self.rejected, "ignored_commands": self.stale,
                           "per_step_us": getattr(self, "breakdown_us", {})}
+        self.stats.update(self.counters())
         self.stats["completed"] = self.k >= self.nsteps
         self.stats["error"] = self.error
         if self.error:
             self.log.error(self.error)
-            self._diagnostics(level=2, message=self.error, force=True)
+            self._diagnostics(force=True)
         elif self.k >= self.nsteps:
             self.log.info(f"run complete: {self.nsteps} samples in {wall:.2f} s wall "
                           f"({self.nsteps / wall:.0f} samples/s)")
@@ -442,17 +561,17 @@ class PlantNode:
         if not STOP.stopped and not self.error and not self.exit_at_end:
             while not STOP.stopped:        # idle until stopped, services still answered
                 self.loop.spin_once(50_000_000)
+                self._diagnostics(message="run complete (idle)")
         return self.shutdown(code)
 
     def shutdown(self, code: int) -> int:
         finish_publishers([self.pub_js, self.pub_es], 2.0)
         if self.stats_file:
-            try:
-                with open(self.stats_file, "w", encoding="utf-8") as fh:
-                    json.dump(self.stats, fh, indent=1)
-            except OSError as exc:
-                print(f"{contract.PLANT_NODE}: cannot write stats_file "
-                      f"{self.stats_file!r}: {exc}", file=sys.stderr)
+            if not self.stats:
+                self.stats = {"mode": self.mode, "scenario": self.scenario.name,
+                              "samples": 0, "completed": False, "error": self.error,
+                              **self.counters()}
+            write_json(self.stats_file, self.stats, contract.PLANT_NODE)
         self.node.destroy_node()
         return code
 

@@ -8,7 +8,8 @@ the two state topics for ``--duration`` seconds and reports point by point (PASS
 SKIP, each with the measured value) what docs/hardware.md requires:
 
   <topic>.topic     exactly one publisher, of type sensor_msgs/msg/JointState
-  <topic>.qos       the publisher matches the controller's reader (reliable, transient-local)
+  <topic>.qos       the publisher matches the controller's reader (reliable; volatile or
+                    transient-local: the reader is volatile)
   <topic>.samples   messages arrive (and are well-formed CDR)
   <topic>.names     names exactly joint1, joint2 / link1_mode1 ... link2_mode2, in that order
   <topic>.lengths   position (and effort on joint_states) has one value per name
@@ -134,10 +135,10 @@ def check_topic(cap: TopicCapture) -> Check:
 
 
 def check_qos(cap: TopicCapture) -> Check:
-    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
-    reader = contract.qos("data")
+    from rclpy.qos import ReliabilityPolicy
+    reader = contract.qos("reader")
     req = (f"compatible with the controller's reader ({_qos_text(reader)}, keep-last "
-           f"{reader.depth}): a reliable, transient-local writer")
+           f"{reader.depth}): a reliable writer (volatile or transient-local)")
     if not cap.publishers:
         return Check(f"{cap.key}.qos", FAIL, "no publisher", req)
     bad, measured = [], []
@@ -148,9 +149,6 @@ def check_qos(cap: TopicCapture) -> Check:
         if q.reliability != ReliabilityPolicy.RELIABLE:
             why.append(f"reliability {_policy(q.reliability)}: the controller's reliable reader "
                        "does not match it")
-        if q.durability != DurabilityPolicy.TRANSIENT_LOCAL:
-            why.append(f"durability {_policy(q.durability)}: the controller's transient-local "
-                       "reader does not match it")
         bad += why
     st = FAIL if bad else PASS
     return Check(f"{cap.key}.qos", st, "; ".join(measured), req, "; ".join(bad))

@@ -107,8 +107,11 @@ def has_leading_stamp(msg_class) -> bool:
 def stamp_ns(cdr: bytes, fallback: int) -> int:
     """Read the leading ``int32 sec, uint32 nanosec`` after the encapsulation header.
 
-    Returns ``fallback`` for a negative stamp (MCAP times are unsigned).
+    Returns ``fallback`` for a negative stamp (MCAP times are unsigned) and for a message too
+    short to hold one (garbage is recorded as it came, never a crash).
     """
+    if len(cdr) < 12:
+        return fallback
     sec, nanosec = (_STAMP_LE if cdr[1] & 1 else _STAMP_BE)(cdr, 4)
     stamp = sec * _NS_PER_S + nanosec
     return stamp if stamp >= 0 else fallback

@@ -1,0 +1,537 @@
+"""scripts/soak: a long real-time run of both nodes with recording, checked for leaks and loss.
+
+    scripts/soak [--duration 600] [--rate 1000] [--scenario paper-3.2-sine]
+                 [--discretization sampled] [--out DIR] [--domain-id N] [--json PATH]
+
+Starts, from the colcon install space, the recorder (flexarm_tools recorder_node, DIR/run.mcap),
+the controller and the plant (``mode: realtime``), each its own process, in a ROS domain of the
+run's own (loopback-only DDS). The plant starts only when the controller and the recorder read
+its state topics and the recorder reads the controller's topics, and runs ``--duration`` s of
+simulated time (its own parameter ``duration``). Meanwhile the resident memory (RSS) of every
+process is sampled once per second. At the end the controller and the recorder are stopped with
+SIGINT, the recording is read back (rosbags AnyReader) and one JSON summary is printed:
+
+  rss_mb          per node: at the end of the warm-up (10 s, or 1/6 of a shorter run), at the
+                  end, the maximum, growth = end - warm-up
+  messages        per topic: published (the nodes' own counts, their stats_file), recorded (in
+                  the MCAP), lost = published - recorded
+  latency_ms      the plant's latency from a state's tick to the receipt of its command
+                  (p50, p90, p99, max), missed_fraction (periods without a fresh command)
+  plant, controller  their counters (rejections, timeouts, clamps, faults, stops, resumes)
+  exit_codes      every process (0 = clean stop)
+  ok              no message lost, every process stopped cleanly, the plant completed
+
+Exit code 0 if ok, else 1. `Rig` and `Probe` are the building blocks (tests/test_faults.py uses
+them to inject faults into the same set-up).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from flexarm_msgs_cfg import contract
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("flexarm_msgs_cfg", "flexarm_plant", "flexarm_controller", "flexarm_tools")
+STATE_TOPICS = ("/" + contract.JOINT_STATES, "/" + contract.ELASTIC_STATES)
+COMMAND_TOPICS = ("/" + contract.EFFORT_COMMAND, "/" + contract.EFFORT_CONTROLLER_COMMANDS,
+                  "/" + contract.DESIRED_STATE)
+START_TIMEOUT = 180.0
+
+
+# ---------------------------------------------------------------------------- environment
+def find_root() -> Path:
+    env = os.environ.get("FLEXARM_ROOT")
+    for cand in ([Path(env)] if env else []) + [REPO_ROOT, Path.cwd()]:
+        if (cand / "ros_ws").is_dir():
+            return cand
+    return REPO_ROOT
+
+
+def node_env(root: Path, domain_id: int, base: dict | None = None) -> dict:
+    """``base`` (default os.environ) with the colcon install space on the paths, loopback-only
+    DDS and the domain (what `source ros_ws/install/setup.bash` + scripts/env.sh set)."""
+    env = dict(os.environ if base is None else base)
+    inst = root / "ros_ws" / "install"
+    pyver = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    prefixes = [str(inst / p) for p in reversed(PACKAGES) if (inst / p).is_dir()]
+
+    def prepend(var, entries):
+        old = [p for p in env.get(var, "").split(os.pathsep) if p]
+        env[var] = os.pathsep.join(list(entries) + [p for p in old if p not in entries])
+    prepend("AMENT_PREFIX_PATH", prefixes)
+    prepend("PYTHONPATH", [f"{p}/lib/{pyver}/site-packages" for p in prefixes])
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.setdefault("NUMBA_CACHE_DIR", str(root / ".venv" / "numba_cache"))
+    return env
+
+
+def executable(root: Path, pkg: str, exe: str) -> list[str]:
+    path = root / "ros_ws" / "install" / pkg / "lib" / pkg / exe
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: run scripts/setup")
+    return [str(path)]
+
+
+def rss_mb(pid: int) -> float | None:
+    """Resident set size of a process in MB (VmRSS of /proc/PID/status), None if gone."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+# ---------------------------------------------------------------------------- processes
+class Proc:
+    """A node process (its own session, output in DIR/<name>.log)."""
+
+    def __init__(self, name: str, argv: list[str], env: dict, logdir: Path):
+        self.name = name
+        self.argv = argv
+        self.log = logdir / f"{name}.log"
+        self.fh = open(self.log, "a")
+        self.p = subprocess.Popen(argv, env=env, stdout=self.fh, stderr=subprocess.STDOUT,
+                                  start_new_session=True)
+        self.pid = self.p.pid
+        self.returncode = None
+
+    def alive(self) -> bool:
+        return self.p.poll() is None
+
+    def text(self) -> str:
+        if not self.fh.closed:
+            self.fh.flush()
+        try:
+            return self.log.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def rss(self) -> float | None:
+        return rss_mb(self.pid) if self.alive() else None
+
+    def send(self, sig) -> None:
+        if self.alive():
+            self.p.send_signal(sig)
+
+    def kill9(self) -> int:
+        """SIGKILL (no chance to clean up), then reap."""
+        if self.alive():
+            self.p.kill()
+        self.returncode = self.p.wait()
+        self.fh.close()
+        return self.returncode
+
+    def stop(self, sig=signal.SIGINT, timeout: float = 30.0) -> int:
+        """``sig``, then SIGKILL after ``timeout`` s; returns the exit code (-9 if killed)."""
+        if self.alive():
+            self.p.send_signal(sig)
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        self.returncode = self.p.returncode
+        if not self.fh.closed:
+            self.fh.close()
+        return self.returncode
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            self.returncode = self.p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+        if not self.fh.closed:
+            self.fh.close()
+        return self.returncode
+
+
+# ---------------------------------------------------------------------------- probe
+class Probe:
+    """An in-process rclpy node (its own context, the rig's domain): the ROS graph, raw
+    subscriptions, /diagnostics, publishers for fault injection, ~/set_active calls."""
+
+    def __init__(self, domain_id: int, name: str = "flexarm_probe"):
+        import rclpy
+        import rclpy.signals
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from flexarm_msgs_cfg.node_support import WaitLoop
+        self.rclpy = rclpy
+        self.ctx = rclpy.Context()
+        rclpy.init(args=[], context=self.ctx, domain_id=domain_id,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = Node(name, context=self.ctx, start_parameter_services=False,
+                         enable_rosout=False)
+        self.client_node = Node(name + "_client", context=self.ctx,
+                                start_parameter_services=False, enable_rosout=False)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.client_node)
+        self.loop = WaitLoop(self.node)
+        self.messages: dict[str, list] = {}      # key -> [(receipt time.time_ns(), bytes)]
+        self.diag: dict[str, list] = {}          # status name -> [(time, level, message, values)]
+        self._clients = {}
+
+    # -- graph
+    def readers(self, topic: str, node_name: str | None = None) -> int:
+        subs = self.node.get_subscriptions_info_by_topic(topic)
+        return sum(1 for s in subs if node_name is None or s.node_name == node_name)
+
+    def writers(self, topic: str, node_name: str | None = None) -> int:
+        pubs = self.node.get_publishers_info_by_topic(topic)
+        return sum(1 for s in pubs if node_name is None or s.node_name == node_name)
+
+    # -- subscriptions
+    def watch(self, key: str, topic_key: str, topic: str | None = None, qos=None) -> list:
+        """Record the raw messages of a topic (``topic_key`` of contract.TOPICS)."""
+        store = self.messages.setdefault(key, [])
+        self.loop.subscribe(topic_key, topic or contract.TOPICS[topic_key].name,
+                            qos or contract.qos("recorder"),
+                            lambda data, info: store.append((time.time_ns(), data)))
+        return store
+
+    def watch_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.serialization import deserialize_message
+
+        def on_diag(data, info):
+            arr = deserialize_message(data, DiagnosticArray)
+            for st in arr.status:
+                lvl = st.level[0] if isinstance(st.level, (bytes, bytearray)) else int(st.level)
+                self.diag.setdefault(st.name, []).append(
+                    (time.time_ns(), lvl, st.message, {kv.key: kv.value for kv in st.values}))
+        self.loop.subscribe("diagnostics", contract.DIAGNOSTICS, contract.qos("diagnostics"),
+                            on_diag)
+
+    def last_diag(self, node: str):
+        """(level, message, values) of the newest /diagnostics status of /<node>, or None."""
+        h = self.diag.get("/" + node.lstrip("/"))
+        return h[-1][1:] if h else None
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                return
+            self.loop.spin_once(int(left * 1e9))
+
+    def spin_until(self, cond, timeout: float, what: str = "condition") -> float:
+        """Spin until ``cond()``; returns the seconds it took; TimeoutError after ``timeout``."""
+        t0 = time.monotonic()
+        while not cond():
+            if time.monotonic() - t0 > timeout:
+                raise TimeoutError(f"{what}: not reached within {timeout:g} s")
+            self.loop.spin_once(20_000_000)
+        return time.monotonic() - t0
+
+    # -- injection and services
+    def publisher(self, topic_key: str, topic: str | None = None, qos=None):
+        return self.node.create_publisher(contract.msg_class(topic_key),
+                                          topic or contract.TOPICS[topic_key].name,
+                                          qos or contract.qos("data"))
+
+    def set_active(self, node: str, active: bool, timeout: float = 30.0):
+        """Call /<node>/set_active (std_srvs/SetBool); returns the response."""
+        from std_srvs.srv import SetBool
+        name = f"/{node.lstrip('/')}/set_active"
+        cli = self._clients.get(name)
+        if cli is None:
+            cli = self._clients[name] = self.client_node.create_client(SetBool, name)
+        if not cli.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f"service {name} not available within {timeout:g} s")
+        fut = cli.call_async(SetBool.Request(data=bool(active)))
+        self.executor.spin_until_future_complete(fut, timeout_sec=timeout)
+        if not fut.done():
+            raise TimeoutError(f"no answer from {name} within {timeout:g} s")
+        return fut.result()
+
+    def close(self) -> None:
+        try:
+            self.executor.shutdown()
+            self.client_node.destroy_node()
+            self.node.destroy_node()
+        finally:
+            self.rclpy.shutdown(context=self.ctx)
+
+
+# ---------------------------------------------------------------------------- the rig
+class Rig:
+    """Recorder, controller and plant (real time) as processes in one domain, with a `Probe`."""
+
+    def __init__(self, out: Path, domain_id: int, scenario: str = "paper-3.2-sine",
+                 rate: float = 1000.0, discretization: str = "sampled", duration: float = 30.0,
+                 plant: dict | None = None, controller: dict | None = None,
+                 root: Path | None = None):
+        self.root = root or find_root()
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.domain_id = domain_id
+        self.env = node_env(self.root, domain_id)
+        self.mcap = self.out / "run.mcap"
+        self.plant_stats = self.out / "plant_stats.json"
+        self.controller_stats = self.out / "controller_stats.json"
+        common = {"scenario": scenario, "mode": "realtime", "rate": float(rate)}
+        self.plant_params = {**common, "duration": float(duration),
+                             "stats_file": str(self.plant_stats), **(plant or {})}
+        self.controller_params = {**common, "discretization": discretization,
+                                  "stats_file": str(self.controller_stats), **(controller or {})}
+        self.procs: dict[str, Proc] = {}
+        self.probe = Probe(domain_id)
+        self._n = {}
+
+    def _params_file(self, name: str, params: dict) -> Path:
+        k = self._n[name] = self._n.get(name, 0) + 1
+        node = {"plant": contract.PLANT_NODE, "controller": contract.CONTROLLER_NODE}[name]
+        path = self.out / f"{name}_params_{k}.yaml"
+        path.write_text(yaml.safe_dump({node: {"ros__parameters": params}}, sort_keys=False))
+        return path
+
+    def start_recorder(self, *extra: str) -> Proc:
+        p = Proc("recorder", executable(self.root, "flexarm_tools", "recorder_node")
+                 + ["-o", str(self.mcap), *extra], self.env, self.out)
+        self.procs["recorder"] = p
+        return p
+
+    def start_controller(self, **params) -> Proc:
+        f = self._params_file("controller", {**self.controller_params, **params})
+        p = Proc("controller", executable(self.root, "flexarm_controller", "controller_node")
+                 + ["--ros-args", "--params-file", str(f)], self.env, self.out)
+        self.procs["controller"] = p
+        return p
+
+    def start_plant(self, **params) -> Proc:
+        f = self._params_file("plant", {**self.plant_params, **params})
+        p = Proc("plant", executable(self.root, "flexarm_plant", "plant_node")
+                 + ["--ros-args", "--params-file", str(f)], self.env, self.out)
+        self.procs["plant"] = p
+        return p
+
+    def wait_recording(self, topics, timeout: float = START_TIMEOUT) -> None:
+        """Until the recorder subscribes every topic of ``topics`` (it does once it has seen a
+        publisher), so nothing published from then on is missed."""
+        rec = self.procs.get("recorder")
+
+        def ready():
+            if rec is not None and not rec.alive():
+                raise RuntimeError(f"the recorder exited:\n{rec.text()}")
+            return all(self.probe.readers(t, "flexarm_recorder") >= 1 for t in topics)
+        self.probe.spin_until(ready, timeout, f"the recorder subscribing {list(topics)}")
+
+    def wait_readers(self, topics, node_name: str, timeout: float = START_TIMEOUT) -> None:
+        self.probe.spin_until(lambda: all(self.probe.readers(t, node_name) >= 1 for t in topics),
+                              timeout, f"{node_name} subscribing {list(topics)}")
+
+    def start_all(self, record: bool = True, plant: dict | None = None,
+                  controller: dict | None = None) -> None:
+        """Recorder, controller, plant; the plant once the recorder reads the controller's
+        topics (so the recording is complete from the first sample)."""
+        if record:
+            self.start_recorder()
+        ctrl = self.start_controller(**(controller or {}))
+        self.wait_readers(STATE_TOPICS, contract.CONTROLLER_NODE)
+        if record:
+            self.wait_recording(COMMAND_TOPICS)
+        if not ctrl.alive():
+            raise RuntimeError(f"the controller exited:\n{ctrl.text()}")
+        self.start_plant(min_subscribers=2 if record else 1, **(plant or {}))
+
+    def stop_all(self, timeout: float = 30.0) -> dict:
+        """SIGINT to every process still running (plant first, recorder last)."""
+        for name in ("plant", "controller", "recorder"):
+            p = self.procs.get(name)
+            if p is not None and p.returncode is None:
+                p.stop(signal.SIGINT, timeout)
+        return {n: p.returncode for n, p in self.procs.items()}
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.alive():
+                p.kill9()
+        self.probe.close()
+
+
+# ---------------------------------------------------------------------------- reading back
+def mcap_counts(path: Path) -> dict:
+    """Messages per topic in a recording (rosbags AnyReader), and the joint_states stamps."""
+    from rosbags.highlevel import AnyReader
+    counts: dict[str, int] = {}
+    with AnyReader([Path(path)]) as reader:
+        for conn in reader.connections:
+            counts[conn.topic] = counts.get(conn.topic, 0) + conn.msgcount
+        total = sum(1 for _ in reader.messages())
+    counts["__iterated__"] = total
+    return counts
+
+
+def read_json(path: Path) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def published_counts(plant: dict, ctrl: dict) -> dict:
+    """Messages each node says it published, per recorded topic."""
+    js = plant.get("published_states")
+    out = {"/" + contract.JOINT_STATES: js, "/" + contract.ELASTIC_STATES: js}
+    for key, topic in (("published_effort_command", contract.EFFORT_COMMAND),
+                       ("published_effort_controller_commands",
+                        contract.EFFORT_CONTROLLER_COMMANDS),
+                       ("published_desired_state", contract.DESIRED_STATE)):
+        out["/" + topic] = ctrl.get(key)
+    return out
+
+
+def compare(published: dict, recorded: dict) -> dict:
+    msgs = {}
+    for topic, n in published.items():
+        r = recorded.get(topic, 0)
+        msgs[topic] = {"published": n, "recorded": r,
+                       "lost": None if n is None else int(n) - int(r)}
+    return msgs
+
+
+# ---------------------------------------------------------------------------- the soak
+def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1000.0,
+             scenario: str = "paper-3.2-sine", discretization: str = "sampled",
+             warmup: float | None = None, node_params: dict | None = None,
+             say=lambda m: None) -> dict:
+    """One soak run; returns the summary (see the module docstring). ``node_params``: extra
+    parameters of both nodes (e.g. sched_priority)."""
+    warmup = min(10.0, duration / 6.0) if warmup is None else warmup
+    rig = Rig(out, domain_id, scenario, rate, discretization, duration,
+              plant=dict(node_params or {}), controller=dict(node_params or {}))
+    rss: dict[str, list] = {}
+    error = ""
+    t_run = None
+    try:
+        rig.probe.watch_diagnostics()
+        say(f"starting (ROS_DOMAIN_ID={domain_id}, {out})")
+        rig.start_all(record=True)
+        plant = rig.procs["plant"]
+
+        def running():
+            d = rig.probe.last_diag(contract.PLANT_NODE)
+            if not plant.alive():
+                raise RuntimeError(f"the plant exited at start-up:\n{plant.text()}")
+            return d is not None and int(d[2].get("sample", 0)) > 0
+        rig.probe.spin_until(running, START_TIMEOUT, "the plant running")
+        t_run = time.monotonic()
+        say(f"running {duration:g} s")
+        next_sample = t_run
+        while plant.alive():
+            now = time.monotonic()
+            if now >= next_sample:
+                next_sample += 1.0
+                for name, p in rig.procs.items():
+                    r = p.rss()
+                    if r is not None:
+                        rss.setdefault(name, []).append((now - t_run, r))
+            if now - t_run > duration + START_TIMEOUT:
+                error = f"the plant still running {duration + START_TIMEOUT:g} s after its start"
+                break
+            rig.probe.spin(0.2)
+        plant.wait(30.0)
+    except (RuntimeError, TimeoutError) as exc:
+        error = str(exc)
+    finally:
+        codes = rig.stop_all()
+        logs = {n: p.text() for n, p in rig.procs.items()}
+        rig.close()
+    plant_stats, ctrl_stats = read_json(rig.plant_stats), read_json(rig.controller_stats)
+    try:
+        recorded = mcap_counts(rig.mcap)
+        mcap_error = ""
+    except Exception as exc:       # a broken recording is a result, not a crash
+        recorded, mcap_error = {}, repr(exc)
+    messages = compare(published_counts(plant_stats, ctrl_stats), recorded)
+    lost = sum(m["lost"] for m in messages.values() if m["lost"] is not None)
+
+    def rss_summary(series):
+        if not series:
+            return {}
+        at_warm = [r for t, r in series if t >= warmup] or [series[-1][1]]
+        start, end = at_warm[0], series[-1][1]
+        return {"start": round(start, 2), "end": round(end, 2),
+                "max": round(max(r for _, r in series), 2), "growth": round(end - start, 2),
+                "first": round(series[0][1], 2), "samples": len(series)}
+    lat = plant_stats.get("latency_ms", {})
+    tracebacks = [n for n, t in logs.items() if "Traceback" in t]
+    ok = (not error and not mcap_error and lost == 0 and not tracebacks
+          and all(c == 0 for c in codes.values()) and bool(plant_stats.get("completed"))
+          and all(m["published"] is not None for m in messages.values()))
+    keys_p = ("published_states", "accepted_commands", "rejected_commands", "rejected_stale",
+              "command_timeouts", "clamped_commands", "missed_periods", "rebases", "slipped_s",
+              "late_ticks", "error")
+    keys_c = ("answered", "rejected_states", "superseded_states", "stops", "resumes",
+              "fault_stale", "fault_nonfinite", "fault_stamp_backwards", "fault_overspeed",
+              "fault_deflection", "fault", "latched", "error")
+    return {
+        "scenario": scenario, "rate_hz": rate, "discretization": discretization,
+        "duration_s": duration, "warmup_s": warmup, "ros_domain_id": domain_id,
+        "node_params": dict(node_params or {}),
+        "wall_s": round(time.monotonic() - t_run, 1) if t_run else None,
+        "rss_mb": {n: rss_summary(s) for n, s in rss.items()},
+        "messages": messages, "lost": lost,
+        "recorded_total": recorded.get("__iterated__"), "mcap": str(rig.mcap),
+        "mcap_error": mcap_error,
+        "latency_ms": {k: lat.get(k) for k in ("p50", "p90", "p99", "max")},
+        "missed_fraction": plant_stats.get("missed_fraction"),
+        "plant": {k: plant_stats.get(k) for k in keys_p},
+        "controller": {k: ctrl_stats.get(k) for k in keys_c},
+        "exit_codes": codes, "tracebacks": tracebacks, "error": error, "ok": ok,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="scripts/soak", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--duration", type=float, default=600.0, help="s of real time (default 600)")
+    ap.add_argument("--rate", type=float, default=1000.0, help="control rate in Hz (1000)")
+    ap.add_argument("--scenario", default="paper-3.2-sine")
+    ap.add_argument("--discretization", default="sampled", choices=("sampled", "direct"))
+    ap.add_argument("--out", default=None, help="run directory (default: a new one in /tmp)")
+    ap.add_argument("--domain-id", type=int, default=None,
+                    help="ROS_DOMAIN_ID (default: a free one, as scripts/run)")
+    ap.add_argument("--sched-priority", type=int, default=0,
+                    help="SCHED_FIFO priority of both nodes (1..99, if permitted; default 0 = "
+                         "normal scheduling)")
+    ap.add_argument("--json", default=None, help="also write the summary here")
+    args = ap.parse_args(argv)
+    if not args.duration > 0 or not args.rate > 0:
+        ap.error("--duration and --rate must be > 0")
+    import tempfile
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="flexarm-soak-"))
+    from .launcher import DomainLock          # the same lock files: never a run's domain
+    lock = DomainLock(args.domain_id)
+    try:
+        summary = run_soak(out, lock.domain_id, args.duration, args.rate, args.scenario,
+                           args.discretization,
+                           node_params={"sched_priority": args.sched_priority}
+                           if args.sched_priority else None,
+                           say=lambda m: print(f"soak: {m}", file=sys.stderr, flush=True))
+    finally:
+        lock.release()
+    text = json.dumps(summary, indent=1, default=str)
+    (out / "soak.json").write_text(text)
+    if args.json:
+        Path(args.json).write_text(text)
+    print(text)
+    return 0 if summary["ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
