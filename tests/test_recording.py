@@ -103,3 +103,46 @@ def test_same_messages_as_the_offline_run(runs):
                     np.testing.assert_array_equal(getattr(x, f), getattr(y, f))
             else:
                 np.testing.assert_array_equal(x.data, y.data)
+
+
+def test_arm_markers_show_the_deformed_arm(runs):
+    """/flexarm/arm_markers: every round(1000 / 30) = 33rd state, stamped like it, in both files
+    (the same bytes, up to DDS's padding); the link strips start at the hub and at link 1's deformed tip, the rigid
+    strip has the link lengths, and the tip offset from the rigid arm is the deflection the
+    state's delta gives (phi_ije delta_ij: the report's only values of the mode shapes)."""
+    from flexarm_msgs_cfg.robot import load_robot
+    ros, sim = runs
+    _, m_ros = _messages(ros / "run.mcap")
+    _, m_sim = _messages(sim / "run.mcap")
+    topic = "/flexarm/arm_markers"
+    every = 33
+    assert len(m_ros[topic]) == len(range(0, 2001, every)) == len(m_sim[topic])
+    for (_, a, _), (_, b, _) in zip(m_ros[topic], m_sim[topic]):
+        # (DDS pads a payload to a multiple of 4 bytes with zeros)
+        assert a[:len(b)] == b and a[len(b):] == bytes(len(a) - len(b)) and len(a) - len(b) < 4
+    states = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec: m
+              for topic_ in ("/flexarm/elastic_states",) for _, _, m in m_ros[topic_]}
+    joints = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec: m
+              for _, _, m in m_ros["/joint_states"]}
+    model = load_robot()
+    l1, l2 = model.link1.l, model.link2.l
+    for k, (_, _, arr) in zip(range(0, 2001, every), m_ros[topic]):
+        link1, link2, joints_m, rigid = arr.markers
+        stamp = link1.header.stamp.sec * 10**9 + link1.header.stamp.nanosec
+        assert stamp == k * 10**6 and link1.header.frame_id == "world"
+        assert [m.id for m in arr.markers] == [0, 1, 2, 3]
+        p1 = np.array([[p.x, p.y] for p in link1.points])
+        p2 = np.array([[p.x, p.y] for p in link2.points])
+        r = np.array([[p.x, p.y] for p in rigid.points])
+        np.testing.assert_allclose(p1[0], [0, 0], atol=1e-15)
+        np.testing.assert_allclose(p2[0], p1[-1], atol=1e-15)
+        assert abs(np.linalg.norm(r[1] - r[0]) - l1) < 1e-12
+        assert abs(np.linalg.norm(r[2] - r[1]) - l2) < 1e-12
+        th = np.asarray(joints[stamp].position)
+        d = np.asarray(states[stamp].position)
+        np.testing.assert_allclose(r[1], l1 * np.array([np.cos(th[0]), np.sin(th[0])]),
+                                   atol=1e-12)
+        # link 1's tip: rigid tip + w_1(l_1) along the link's normal
+        w1 = d[0:2] @ np.asarray(model.link1.phi_e)
+        normal = np.array([-np.sin(th[0]), np.cos(th[0])])
+        np.testing.assert_allclose(p1[-1], r[1] + w1 * normal, atol=1e-12)

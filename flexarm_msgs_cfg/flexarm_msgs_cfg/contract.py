@@ -33,6 +33,7 @@ EFFORT_CONTROLLER_COMMANDS = "effort_controller/commands"   # controller: [tau1,
 DESIRED_STATE = "flexarm/desired_state"              # controller: q_d, q_d'
 CLOCK = "/clock"                                     # plant (lock-step): simulation time
 DIAGNOSTICS = "/diagnostics"                         # both: health
+ARM_MARKERS = "flexarm/arm_markers"                  # plant: the deformed arm (MarkerArray)
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ TOPICS = {
                            ("position", "velocity")),
     "clock": Topic(CLOCK, "rosgraph_msgs/msg/Clock"),
     "diagnostics": Topic(DIAGNOSTICS, "diagnostic_msgs/msg/DiagnosticArray"),
+    "arm_markers": Topic(ARM_MARKERS, "visualization_msgs/msg/MarkerArray"),
 }
 
 # ---------------------------------------------------------------------------- QoS
@@ -69,7 +71,8 @@ def qos(kind: str = "data"):
     keep-last QOS_DEPTH, volatile: matches volatile and transient-local writers), "recorder"
     (a logging reader of the data topics: volatile like "reader", deeper history, so a slow
     reader drops nothing it has received), "clock" (reliable keep-last 10, volatile, like
-    Gazebo's /clock), "diagnostics" (reliable, 10, volatile)."""
+    Gazebo's /clock), "diagnostics" (reliable, 10, volatile), "markers" (reliable, 10,
+    transient-local: a viewer opened late still gets the arm's latest shape)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     if kind == "data":
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QOS_DEPTH,
@@ -80,6 +83,10 @@ def qos(kind: str = "data"):
                           depth=QOS_DEPTH if kind == "reader" else RECORDER_DEPTH,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
+    if kind == "markers":
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
     if kind in ("clock", "diagnostics"):
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                           reliability=ReliabilityPolicy.RELIABLE,
@@ -172,6 +179,12 @@ PARAMETERS = (
     Param("delta_bound", "double", 0.0, ("controller",),
           "max |delta_ij| (m) above which the controller stops, latched (Eigenschaft 2.1); "
           "0 = the robot file's delta_bound"),
+    Param("marker_rate", "double", 30.0, ("plant",),
+          "Hz of flexarm/arm_markers (the deformed arm as MarkerArray, every "
+          "round(rate / marker_rate)-th sample, stamped like it); 0 = off"),
+    Param("marker_scale", "double", 1.0, ("plant",),
+          "deflections x this in flexarm/arm_markers (1 = true size), > 0"),
+    Param("marker_frame", "string", "world", ("plant",), "frame_id of flexarm/arm_markers"),
     Param("start_active", "bool", True, ("plant", "controller"),
           "start active (plant: torque enabled; controller: commanding); else wait for "
           "~/set_active (std_srvs/SetBool) true"),
@@ -185,6 +198,14 @@ PARAMETERS = (
 
 # parameters rclpy itself declares (never refused as unknown)
 ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def default(name: str):
+    """The default value of parameter ``name``."""
+    for p in PARAMETERS:
+        if p.name == name:
+            return p.default
+    raise KeyError(name)
 
 
 def parameters_of(node: str) -> tuple:

@@ -40,7 +40,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from flexarm_msgs_cfg import cdr, contract
+from flexarm_msgs_cfg import cdr, contract, markers
 from flexarm_msgs_cfg.node_support import (STOP, NodeParameters, RateMeter, WaitLoop,
                                            check_vector, diagnostic_array, fine_timer_slack,
                                            finish_publishers, realtime_scheduling, run_main,
@@ -128,6 +128,13 @@ class PlantNode:
                                  "the stamped flexarm/effort_command (effort_command or both)")
         self.active = p.get("start_active")
         self.stats_file = p.get("stats_file")
+        marker_rate = p.get("marker_rate")
+        if marker_rate < 0:
+            raise ParameterError(f"parameter marker_rate = {marker_rate!r}: must be >= 0 (Hz)")
+        self.marker_scale = p.get("marker_scale")
+        if not self.marker_scale > 0:
+            raise ParameterError(f"parameter marker_scale = {self.marker_scale!r}: must be > 0")
+        self.marker_frame = p.get("marker_frame") or "world"
 
         sc = self.scenario
         self.rate = sc.controller.rate_hz
@@ -156,6 +163,10 @@ class PlantNode:
                           if self.mode == "lockstep" else None)
         self.pub_diag = n.create_publisher(contract.msg_class("diagnostics"), contract.DIAGNOSTICS,
                                            contract.qos("diagnostics"))
+        self.marker_every = markers.marker_every(self.rate, marker_rate)
+        self.pub_markers = (n.create_publisher(contract.msg_class("arm_markers"),
+                                               contract.ARM_MARKERS, contract.qos("markers"))
+                            if self.marker_every else None)
         self.loop = WaitLoop(n)
         self.sub_cmd = self.sub_arr = None
         if self.command_input in ("effort_command", "both"):
@@ -289,6 +300,9 @@ class PlantNode:
         self.pub_es.publish(self.es_codec.encode(stamp_ns, position=x[2:N], velocity=x[N + 2:]))
         if self.pub_clock is not None:
             self.pub_clock.publish(cdr.encode_clock(stamp_ns))
+        if self.marker_every and self.published % self.marker_every == 0:
+            self.pub_markers.publish(markers.marker_array(
+                self.plant.model, x[:N], stamp_ns, self.marker_frame, self.marker_scale))
         self.published += 1
         self._sample_rate.count += 1
         self.last_stamp = stamp_ns

@@ -3,7 +3,8 @@
 Per control sample k (stamp t_k): /clock, /joint_states (position θ, velocity θ', effort = the
 torque applied over the period ending at t_k, zero at k = 0 — the plant node's convention),
 /flexarm/elastic_states, /flexarm/desired_state, /flexarm/effort_command (effort τ_k, stamp t_k)
-and /effort_controller/commands. Serialized with the nodes' own encoders (flexarm_msgs_cfg.cdr),
+and /effort_controller/commands; every `markers.marker_every`-th sample /flexarm/arm_markers
+(the plant node's defaults: 30 Hz, true-size deflections, frame "world"). Serialized with the nodes' own encoders (flexarm_msgs_cfg.cdr),
 written with mcap_io.BagWriter (rosbag2 layout); log time = publish time = the stamp (sim time).
 A metadata record ``flexarm`` carries the scenario, so plots and replays know what ran.
 """
@@ -14,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from flexarm_msgs_cfg import cdr, contract
+from flexarm_msgs_cfg import cdr, contract, markers
 from flexarm_msgs_cfg.robot import COORD_NAMES, JOINT_NAMES, MODE_NAMES
 from flexarm_msgs_cfg.scenario import Scenario, scenario_to_dict
 
-from .mcap_io import BagWriter
+from .mcap_io import BagWriter, serialize_exact
 from .simulation import COL
 
 # topic key -> (name, type, QoS kind), in the order written per sample
@@ -30,6 +31,7 @@ TOPICS = (
     ("effort_command", "/" + contract.EFFORT_COMMAND, "sensor_msgs/msg/JointState", "data"),
     ("effort_controller_commands", "/" + contract.EFFORT_CONTROLLER_COMMANDS,
      "std_msgs/msg/Float64MultiArray", "data"),
+    ("arm_markers", "/" + contract.ARM_MARKERS, "visualization_msgs/msg/MarkerArray", "markers"),
 )
 
 
@@ -65,6 +67,9 @@ def write_offline_mcap(path: Path, scen: Scenario, log: np.ndarray, period_ns: i
         bag.add_metadata("flexarm", run_metadata(scen))
         names = [t[1] for t in TOPICS]
         w = bag.write
+        every = markers.marker_every(1e9 / period_ns, contract.default("marker_rate"))
+        model = scen.plant_model() if every else None
+        frame, scale = contract.default("marker_frame"), contract.default("marker_scale")
         for k, t_ns in enumerate(stamps):
             w(names[0], cdr.encode_clock(t_ns), t_ns, t_ns)
             w(names[1], js.encode(t_ns, position=theta[k], velocity=dtheta[k], effort=applied[k]),
@@ -73,5 +78,9 @@ def write_offline_mcap(path: Path, scen: Scenario, log: np.ndarray, period_ns: i
             w(names[3], ds.encode(t_ns, position=q_d[k], velocity=qd_d[k]), t_ns, t_ns)
             w(names[4], ec.encode(t_ns, effort=tau[k]), t_ns, t_ns)
             w(names[5], fa.encode(tau[k]), t_ns, t_ns)
+            if every and k % every == 0:
+                q = np.concatenate([theta[k], delta[k]])
+                w(names[6], serialize_exact(markers.marker_array(model, q, t_ns, frame, scale)),
+                  t_ns, t_ns)
         counts = dict(bag.counts)
     return counts
