@@ -16,6 +16,8 @@
   <exec_depend>flexarm_msgs_cfg</exec_depend>
   <exec_depend>flexarm_plant</exec_depend>
   <exec_depend>flexarm_controller</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

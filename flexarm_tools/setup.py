@@ -10,6 +10,8 @@ setup(
         # ament index marker: makes the package discoverable (ros2 run, ament_index_python).
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
+        # for a regular ROS install (ros2 launch); scripts/run is what runs here
+        ('share/' + package_name + '/launch', ['launch/flexarm.launch.py']),
     ],
     install_requires=['setuptools'],
     zip_safe=False,

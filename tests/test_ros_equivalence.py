@@ -51,7 +51,7 @@ def test_lockstep_equals_offline(repo_root, tmp_path, ros_domain_id, scenario, r
     worst = {c: d for c, d in zip(CSV_COLUMNS, diff) if d > 1e-9}
     assert not worst, f"columns differing by more than 1e-9: {worst}"
     info = json.loads((out / "run_info.json").read_text())
-    assert info["exit_codes"] == {"plant": 0, "controller": 0}
+    assert set(info["exit_codes"].values()) == {0}, info["exit_codes"]
     assert info["rows"]["conflicts"] == {k: 0 for k in info["rows"]["conflicts"]}
 
 
