@@ -240,11 +240,14 @@ def test_plant_killed_controller_stops_then_resumes(make_rig):
     n_after = len(cmds)
     rig.probe.spin(2.0)
     assert len(cmds) == n_after, "commands after the stale stop"
-    # after the last state: at most its answer, then one zero command (the stop), then silence
+    # after the last state: answers to states already published (the controller may be a
+    # sample or two behind the probe), then one zero command (the stop), then silence
     last_state = max(t for t, _ in states)
+    last_stamp = max(effort_of(d)[0] for _, d in states)
     tail = [(t, *effort_of(d)) for t, d in cmds if t > last_state]
     zeros = [c for c in tail if np.array_equal(c[2], [0.0, 0.0])]
-    assert 1 <= len(tail) <= 2 and len(zeros) == 1 and zeros[0] is tail[-1], tail
+    assert len(zeros) == 1 and zeros[0] is tail[-1], tail
+    assert all(c[1] <= last_stamp for c in tail) and len(tail) <= 5, tail
     stale_s = 50 * 1e-3                       # stale_periods (default 50) x 1 ms
     assert (zeros[0][0] - last_state) * 1e-9 < 10 * stale_s + 0.5
     assert t_kill > 0

@@ -132,7 +132,10 @@ def test_run_mcap_holds_every_sample_and_matches_the_csv(run_dir):
                      "/flexarm/elastic_states": "sensor_msgs/msg/JointState",
                      "/flexarm/desired_state": "sensor_msgs/msg/JointState",
                      "/flexarm/effort_command": "sensor_msgs/msg/JointState",
-                     "/effort_controller/commands": "std_msgs/msg/Float64MultiArray"}
+                     "/effort_controller/commands": "std_msgs/msg/Float64MultiArray",
+                     "/flexarm/arm_markers": "visualization_msgs/msg/MarkerArray"}
+    markers = msgs.pop("/flexarm/arm_markers")            # every 33rd sample at 1 kHz (30 Hz)
+    assert len(markers) == len(range(0, len(data), 33))
     assert all(len(v) == len(data) for v in msgs.values())
     stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
     js = msgs["/joint_states"]
