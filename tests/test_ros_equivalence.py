@@ -51,6 +51,7 @@ def test_lockstep_equals_offline(repo_root, tmp_path, ros_domain_id, scenario, r
     worst = {c: d for c, d in zip(CSV_COLUMNS, diff) if d > 1e-9}
     assert not worst, f"columns differing by more than 1e-9: {worst}"
     info = json.loads((out / "run_info.json").read_text())
+    assert info["csv_source"] == "mcap"          # scripts/run's rows come from its recording
     assert set(info["exit_codes"].values()) == {0}, info["exit_codes"]
     assert info["rows"]["conflicts"] == {k: 0 for k in info["rows"]["conflicts"]}
 
@@ -68,15 +69,16 @@ def test_lockstep_log_rate_thinning(repo_root, tmp_path, ros_domain_id):
     assert np.abs(ros - off).max() <= 1e-9
 
 
-def test_lockstep_csv_from_mcap_recording(repo_root, tmp_path, ros_domain_id):
-    """The final design: scripts/run records run.mcap (recorder node) and run.csv is derived
-    from the recorded messages; the same rows as the offline run and as the in-process logger."""
+def test_lockstep_logger_and_recording_agree(repo_root, tmp_path, ros_domain_id):
+    """scripts/run derives run.csv from run.mcap (the recorder node's file; the equivalence cases
+    above test that path); with --csv-from logger an in-process logger subscribes too: the two
+    give the same rows, and the same as the offline run."""
     out = tmp_path / "ros"
     _ros_run(repo_root, out, "paper-3.2-sine", 1000.0, "sampled", 2.0, ros_domain_id,
-             ("--csv-from", "mcap"))
+             ("--csv-from", "logger"))
     assert (out / "run.mcap").stat().st_size > 0
     info = json.loads((out / "run_info.json").read_text())
-    assert info["csv_source"] == "mcap" and info["mcap"]["same_rows_as_logger"]
+    assert info["csv_source"] == "logger" and info["mcap"]["same_rows_as_logger"]
     _, ros = read_csv(out / "run.csv")
     scen = load_scenario("paper-3.2-sine").with_overrides(duration=2.0, rate_hz=1000.0,
                                                           discretization="sampled")

@@ -301,7 +301,7 @@ def run(quick: bool = False, repeats: int | None = None) -> dict:
     res["lockstep_vs_pingpong"] = res["lockstep_steps_per_s"] / res["pingpong_steps_per_s"]
     res["lockstep_runs"], res["pingpong_runs"], res["pingpong_raw_runs"] = ls, pp, raw
     res.update(realtime_stats(10.0 if quick else 60.0))
-    res.update(recording_figures(1 if quick else 3, 1.0 if quick else 5.0))
+    res.update(recording_figures(1 if quick else 3, 1.0 if quick else 10.0))
     return res
 
 

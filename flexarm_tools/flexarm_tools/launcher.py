@@ -8,18 +8,21 @@
    choose) with loopback-only discovery;
 3. writes DIR/params.yaml and starts, from the colcon install space (scripts/ros2run, i.e.
    ros_ws/install/<pkg>/lib/<pkg>/<exe>), ``controller_node`` and ``plant_node``;
-4. logs the four row topics with an in-process rclpy subscriber (raw, reliable, transient-local,
-   deep history; the plant starts only when this logger and the controller are matched), so no
-   message is lost;
-5. waits for the plant to finish ``duration``, then stops the controller (SIGINT, then SIGTERM,
-   then SIGKILL after timeouts);
-6. writes DIR/run.csv (`runlog.rows_from_messages`: the columns and row convention of
-   scripts/simulate), summary.json, scenario.yaml, run_info.json (domain, exit codes, message
-   counts, plant timing statistics) and the node logs DIR/plant.log, DIR/controller.log.
+4. records every topic into DIR/run.mcap with the recorder node (started first; the plant starts
+   only when the recorder has subscribed the controller's topics and its own have
+   ``min_subscribers``), so no message is lost;
+5. waits for the plant to finish ``duration``, then stops the controller and the recorder
+   (SIGINT, then SIGTERM, then SIGKILL after timeouts; each node's stop waits until its readers
+   have acknowledged what it published);
+6. writes DIR/run.csv from the recording (`runlog.rows_from_messages`: the columns and row
+   convention of scripts/simulate), summary.json, scenario.yaml, run_info.json (domain, exit
+   codes, message counts, plant timing statistics) and the node logs DIR/*.log.
 
-By default the recorder node also records every topic into DIR/run.mcap (started first; the
-plant waits for it too) and run_info says whether the recording gives the same rows as the
-logger; ``--no-record`` leaves it out, ``--csv-from mcap`` derives run.csv from the recording.
+``--no-record``: no recorder; an in-process rclpy subscriber (raw, reliable, transient-local,
+deep history) logs the four row topics instead. ``--csv-from logger`` with a recording: both, and
+run_info says whether they give the same rows. (Deriving run.csv from the recording leaves one
+reader fewer on every topic of the loop: measured, lock-step steps/s with the logger and the
+recorder were 0.85 of the logger alone, see scripts/bench recorder_overhead_ratio.)
 
 Exit code 0 if both nodes ended cleanly and (lock-step) every sample has a row; 1 otherwise;
 2 for invalid arguments.
@@ -130,7 +133,9 @@ class Logger:
 
     TOPICS = ("joint_states", "elastic_states", "desired_state", "effort_command")
 
-    def __init__(self, domain_id: int):
+    def __init__(self, domain_id: int, subscribe: bool = True):
+        """``subscribe=False``: only a window on the ROS graph (discovery), no data: when the
+        recording gives run.csv, one reader fewer on every topic of the loop."""
         import rclpy
         import rclpy.signals
         from rclpy.node import Node
@@ -146,8 +151,9 @@ class Logger:
         self.data = {k: [] for k in self.TOPICS}
         self.stamps = {k: set() for k in self.TOPICS}
         self.last_message = time.monotonic()
+        self.subscribing = subscribe
         q = self.qos()
-        for key in self.TOPICS:
+        for key in self.TOPICS if subscribe else ():
             self.subs[key] = self.loop.subscribe(key, contract.TOPICS[key].name, q,
                                                  self._handler(key))
 
@@ -167,7 +173,10 @@ class Logger:
                    for k in keys)
 
     def matched(self, keys) -> bool:
-        """True when every topic of ``keys`` has a matched publisher."""
+        """True when every topic of ``keys`` has a matched publisher (without subscriptions:
+        a publisher in the graph)."""
+        if not self.subscribing:
+            return all(self.node.count_publishers(contract.TOPICS[k].name) >= 1 for k in keys)
         return all(self.subs[k].get_publisher_count() >= 1 for k in keys)
 
     def _handler(self, key):
@@ -188,6 +197,9 @@ class Logger:
         while True:
             left = end - time.monotonic()
             if left <= 0:
+                break
+            if not self.subscribing:
+                time.sleep(left)
                 break
             self.loop.spin_once(int(left * 1e9))
 
@@ -260,12 +272,16 @@ class _StartError(Exception):
 
 def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = None,
         timeout: float | None = None, from_source: bool = False, quiet: bool = False,
-        root: Path | None = None, record: bool = False, csv_source: str = "logger") -> dict:
+        root: Path | None = None, record: bool = False, csv_source: str | None = None) -> dict:
     """Run ``scen`` through the nodes; writes the run directory; returns run_info.
 
     ``record``: also record DIR/run.mcap with the recorder node (flexarm_tools recorder_node);
-    ``csv_source``: "logger" (the in-process logger) or "mcap" (the recording) gives run.csv;
-    with both available, run_info says whether the two give the same rows."""
+    ``csv_source``: "mcap" (the recording; the default when recording: the in-process logger
+    is then not subscribed, so the loop's publishers serve one reader fewer) or "logger" (the
+    in-process logger; with a recording too, run_info says whether the two give the same
+    rows)."""
+    if csv_source is None:
+        csv_source = "mcap" if record else "logger"
     if csv_source == "mcap" and not record:
         raise ValueError("csv_source='mcap' needs record=True")
     from . import runfiles, runlog
@@ -284,8 +300,10 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
     if stats_file.exists():
         stats_file.unlink()
     params = out / "params.yaml"
+    use_logger = csv_source == "logger"
+    readers = int(use_logger) + int(record)          # besides the controller
     write_params(params, scen, mode, {"stats_file": str(stats_file),
-                                      "min_subscribers": 3 if record else 2})
+                                      "min_subscribers": 1 + readers})
     mcap = out / "run.mcap"
     if record and mcap.exists():
         mcap.unlink()
@@ -300,7 +318,7 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
         _Interrupted.flag = True
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     _Interrupted.flag = False
-    logger = Logger(dom)
+    logger = Logger(dom, subscribe=use_logger)
     procs = {}
     t_start = time.monotonic()
     error = ""
@@ -322,7 +340,6 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
                                                   stderr=subprocess.STDOUT, cwd=os.getcwd(),
                                                   start_new_session=True), fh)
         ctrl = start("controller", "flexarm_controller", "controller_node")
-        readers = 2 if record else 1
         while not (logger.matched(("effort_command", "desired_state"))
                    and logger.readers(("effort_command", "desired_state")) >= readers):
             logger.spin(0.05)
@@ -348,8 +365,10 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
                 error = f"timeout after {timeout:g} s"
                 break
         # let the logger drain what the plant and the controller published
+        # (without it, the nodes' stops do that for the recorder: each waits until its
+        # readers have acknowledged every message, docs/nodes.md)
         drain_end = time.monotonic() + 30.0
-        while time.monotonic() < drain_end and not _Interrupted.flag:
+        while use_logger and time.monotonic() < drain_end and not _Interrupted.flag:
             if mode == "lockstep" and logger.complete(nsteps):
                 break
             if time.monotonic() - logger.last_message > (2.0 if mode == "lockstep" else 0.5):
@@ -396,6 +415,9 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
                                                         and (mlog == log).all())}
             if csv_source == "mcap":
                 log, info["rows"] = mlog, mrep
+                if not use_logger:
+                    del info["mcap"]["same_rows_as_logger"]
+                    info["messages"] = {k: v for k, v in mrep["messages"].items()}
         except Exception as exc:      # a missing or broken recording: reported, not fatal
             info["mcap"] = {"file": str(mcap), "error": repr(exc)}
             if csv_source == "mcap":
@@ -449,8 +471,10 @@ def main(argv=None) -> int:
     p.add_argument("--no-record", dest="record", action="store_false",
                    help="do not record DIR/run.mcap (by default the recorder node records every "
                         "topic, rosbag2-compatible)")
-    p.add_argument("--csv-from", choices=("logger", "mcap"), default="logger",
-                   help="run.csv from the in-process logger (default) or from run.mcap")
+    p.add_argument("--csv-from", choices=("logger", "mcap"), default=None,
+                   help="run.csv from run.mcap (default when recording: no extra subscriber "
+                        "in the loop) or from an in-process logger (default with --no-record; "
+                        "with a recording, run_info.json says whether both give the same rows)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     if args.csv_from == "mcap" and not args.record:

@@ -247,8 +247,13 @@ def main(argv: Sequence[str] = None) -> int:
         return 1
     try:
         while not stop_signals and rclpy.ok():
-            if not recorder.poll():
-                time.sleep(POLL_PERIOD_S)
+            # batches, also under load: taking messages as they trickle in would wake this
+            # process per message and compete with the nodes it records
+            t0 = time.monotonic()
+            recorder.poll()
+            rest = POLL_PERIOD_S - (time.monotonic() - t0)
+            if rest > 0:
+                time.sleep(rest)
         recorder.poll()   # what arrived up to the signal
     finally:
         recorder.close()
