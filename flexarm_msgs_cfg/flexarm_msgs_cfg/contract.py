@@ -188,9 +188,10 @@ PARAMETERS = (
     Param("start_active", "bool", True, ("plant", "controller"),
           "start active (plant: torque enabled; controller: commanding); else wait for "
           "~/set_active (std_srvs/SetBool) true"),
-    Param("sched_priority", "int", 0, _BOTH,
-          "real-time mode: run the node's threads SCHED_FIFO at this priority (1..99; needs the "
-          "permission); 0 = normal scheduling"),
+    Param("sched_priority", "int", 50, _BOTH,
+          "real-time mode: run the node's threads SCHED_FIFO at this priority (1..99), as "
+          "ros2_control's controller manager does; where not permitted a warning and normal "
+          "scheduling; 0 = normal scheduling"),
     Param("stats_file", "string", "", _BOTH,
           "write the run's statistics (plant: timing, latency, missed periods, counters; "
           "controller: counters, faults) as JSON here at the end"),

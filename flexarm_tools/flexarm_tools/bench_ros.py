@@ -230,9 +230,11 @@ def pingpong_steps_per_s(n: int = 5000, variant: str = "executor", timeout: floa
 # ---------------------------------------------------------------------------- real-time
 def realtime_stats(duration: float = 60.0, rate: float = 1000.0, discretization: str = "sampled",
                    scenario: str = "paper-3.1-constant", timeout: float | None = None,
-                   sched_priority: int = 0) -> dict:
-    """Real-time mode: latency p50/p99 (ms) and the missed-period fraction. ``sched_priority``
-    > 0 runs both nodes SCHED_FIFO (parameter sched_priority)."""
+                   sched_priority: int | None = None) -> dict:
+    """Real-time mode: latency p50/p99 (ms) and the missed-period fraction. ``sched_priority``:
+    the nodes' parameter (None: its default, SCHED_FIFO 50 where permitted; 0: normal)."""
+    if sched_priority is None:
+        sched_priority = contract.default("sched_priority")
     st = _run_nodes({"scenario": scenario, "mode": "realtime", "rate": float(rate),
                      "discretization": discretization, "duration": float(duration),
                      "sched_priority": int(sched_priority)},

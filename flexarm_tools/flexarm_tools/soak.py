@@ -506,9 +506,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="run directory (default: a new one in /tmp)")
     ap.add_argument("--domain-id", type=int, default=None,
                     help="ROS_DOMAIN_ID (default: a free one, as scripts/run)")
-    ap.add_argument("--sched-priority", type=int, default=0,
-                    help="SCHED_FIFO priority of both nodes (1..99, if permitted; default 0 = "
-                         "normal scheduling)")
+    ap.add_argument("--sched-priority", type=int, default=None,
+                    help="SCHED_FIFO priority of both nodes (1..99, if permitted; 0 = normal "
+                         "scheduling; default: the nodes' default, 50)")
     ap.add_argument("--json", default=None, help="also write the summary here")
     args = ap.parse_args(argv)
     if not args.duration > 0 or not args.rate > 0:
@@ -521,7 +521,7 @@ def main(argv=None) -> int:
         summary = run_soak(out, lock.domain_id, args.duration, args.rate, args.scenario,
                            args.discretization,
                            node_params={"sched_priority": args.sched_priority}
-                           if args.sched_priority else None,
+                           if args.sched_priority is not None else None,
                            say=lambda m: print(f"soak: {m}", file=sys.stderr, flush=True))
     finally:
         lock.release()
