@@ -146,3 +146,45 @@ def test_arm_markers_show_the_deformed_arm(runs):
         w1 = d[0:2] @ np.asarray(model.link1.phi_e)
         normal = np.array([-np.sin(th[0]), np.cos(th[0])])
         np.testing.assert_allclose(p1[-1], r[1] + w1 * normal, atol=1e-12)
+
+
+def test_scripts_run_with_the_recorder_killed(repo_root, tmp_path, ros_domain_id):
+    """kill -9 of the recorder during scripts/run: the run goes on, the launcher rewrites the
+    cut run.mcap into a complete one (every finished chunk), derives the rows it holds and
+    reports the run as incomplete instead of passing it off as whole."""
+    import json
+    import os
+    import signal
+    import time
+    out = tmp_path / "cut"
+    p = subprocess.Popen(["bash", str(repo_root / "scripts" / "run"), "--scenario",
+                          "paper-3.2-sine", "--rate", "1000", "--discretization", "sampled",
+                          "--duration", "8", "--domain-id", str(ros_domain_id), "--out",
+                          str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not ((out / "plant.log").exists()
+                   and "starting" in (out / "plant.log").read_text(errors="replace")):
+            assert p.poll() is None and time.monotonic() < deadline, p.stdout.read()
+            time.sleep(0.2)
+        time.sleep(3.0)                                   # > 2 chunk intervals recorded
+        pids = subprocess.run(["pgrep", "-f", f"recorder_node -o {out}/run.mcap"],
+                              capture_output=True, text=True).stdout.split()
+        assert len(pids) == 1, pids
+        os.kill(int(pids[0]), signal.SIGKILL)
+        text = p.communicate(timeout=300)[0]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 1, text                       # incomplete rows: an error, said
+    info = json.loads((out / "run_info.json").read_text())
+    assert info["exit_codes"] == {"plant": 0, "controller": 0, "recorder": -9}, info
+    assert info["mcap"]["recovered"] and "rows" in info["error"], info
+    conns, msgs = _messages(out / "run.mcap")            # complete again: rosbags reads it
+    n = len(msgs["/joint_states"])
+    assert 1000 < n < 8001
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+              for _, _, m in msgs["/joint_states"]]
+    assert stamps == [k * 10**6 for k in range(n)]        # a prefix, nothing missing inside it
+    _, data = read_csv(out / "run.csv")
+    assert 1000 < len(data) <= n

@@ -408,9 +408,20 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
     info["rows"] = rep
     if record:
         try:
+            recovered = False
+            if codes.get("recorder") != 0 and mcap.exists():
+                # the recorder died (kill -9, a crash): rewrite what it finished into a
+                # complete file in place (every chunk before the end; mcap_io.recover)
+                from .mcap_io import recover
+                fixed = out / "run.recovered.mcap"
+                recover(mcap, fixed)
+                os.replace(fixed, mcap)
+                recovered = True
+                say(f"the recorder exited with code {codes.get('recorder')}: {mcap} recovered "
+                    "(messages after its last finished chunk are lost)")
             mlog, mrep = runlog.rows_from_messages(runlog.records_from_mcap(mcap), period,
                                                    log_every, origin_ns=origin)
-            info["mcap"] = {"file": str(mcap), "rows": mrep,
+            info["mcap"] = {"file": str(mcap), "rows": mrep, "recovered": recovered,
                             "same_rows_as_logger": bool(mlog.shape == log.shape
                                                         and (mlog == log).all())}
             if csv_source == "mcap":
