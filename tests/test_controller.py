@@ -155,3 +155,52 @@ def test_controller_refuses_model_outside_validity(model):
     ctrl = Controller(model, ControllerConfig(), Trajectory.constant([0.0, 0.0]))
     with pytest.raises(ControllerError, match="positive definite"):
         ctrl.update(0.0, np.r_[0, math.pi / 2, 0.3, 0, 0, 0], np.zeros(6))
+
+
+def _delayed_run(delay: int, predict: bool, duration: float = 2.0):
+    """paper-3.2-sine at 1 kHz `sampled`; the command computed from the state at t_k acts from
+    t_{k+delay} on (real time: delay 1 when the answer makes the next tick). With ``predict`` the
+    controller answers the state `Controller.predict` gives ``delay`` periods ahead under the
+    commands still in flight. Returns the time the arm ran away (|q'| > 10), or None."""
+    from flexarm_tools.simulation import build
+    scen = load_scenario("paper-3.2-sine").with_overrides(rate_hz=1000.0,
+                                                          discretization="sampled")
+    plant, ctrl = build(scen)
+    h = scen.controller.period
+    x = np.array(scen.x0, float)
+    flight = [np.zeros(2)] * delay
+    for k in range(int(round(duration / h))):
+        q, qd, t = x[:6], x[6:], k * h
+        if predict:
+            for tau in flight:
+                q, qd = ctrl.predict(q, qd, tau, h)
+            t += delay * h
+        tau, *_ = ctrl.update(t, q, qd)
+        flight.append(np.array(tau))
+        x = plant.step(x, flight.pop(0), h)
+        if np.linalg.norm(x[6:]) > 10:
+            return t
+    return None
+
+
+def test_predict_is_the_model_one_period_ahead():
+    from flexarm_tools.simulation import build
+    scen = load_scenario("paper-3.2-sine").with_overrides(rate_hz=1000.0,
+                                                          discretization="sampled")
+    plant, ctrl = build(scen)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x = np.concatenate([[-1.4, 0.3], rng.normal(0, 0.01, 4), rng.normal(0, 0.3, 6)])
+        tau = rng.normal(0, 5, 2)
+        q, qd = ctrl.predict(x[:6], x[6:], tau, 1e-3)
+        # the plant's RK4 with 0.1 ms substeps against the predictor's 0.25 ms
+        assert np.abs(np.concatenate([q, qd]) - plant.step(x.copy(), tau, 1e-3)).max() < 1e-5
+
+
+def test_two_periods_of_command_delay_need_the_prediction():
+    """With the report's gains the 1 kHz sampled law survives one period of command delay but
+    not two; predicting the state over the delay (exact model) restores it."""
+    assert _delayed_run(1, predict=False) is None
+    assert _delayed_run(2, predict=False) is not None          # runs away within 0.1 s
+    assert _delayed_run(2, predict=True) is None
+    assert _delayed_run(3, predict=True) is None

@@ -6,13 +6,19 @@ imports the plant: its model is the robot description of flexarm_msgs_cfg.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from flexarm_msgs_cfg.kernels import STATUS_OK as KERNEL_OK, pack, rk4_hold, rk4_work
 from flexarm_msgs_cfg.robot import N, N_ELASTIC, RobotModel
 from flexarm_msgs_cfg.scenario import ControllerConfig
 
 from .law import DISCRETIZATIONS, LAWS, N_INTERNALS, STATUS_OK, WORK_SHAPE, control_step
 from .trajectories import Trajectory
+
+
+PREDICT_SUBSTEP = 2.5e-4     # s: RK4 substep of `predict` (omega h = 0.05 on the 32 Hz mode)
 
 
 class ControllerError(RuntimeError):
@@ -39,6 +45,29 @@ class Controller:
         self.t_start = 0.0    # time origin of the e^(-beta t) of (3.56): the last (re)start
         self._traj = np.empty(6)
         self._w = np.empty(WORK_SHAPE)
+        self._pred = None     # predictor work (first `predict`)
+
+    def predict(self, q, qd, tau_held, dt: float):
+        """(q, q') ``dt`` ahead by the controller's model with ``tau_held`` held (RK4, substeps
+        <= PREDICT_SUBSTEP): delay compensation for real time, where the command computed from
+        the state at t_k acts only from the plant's next tick t_k + h on, while the previous
+        command still acts. With the report's gains the sampled law is stable with one period
+        of command delay but not with two (tests/test_controller.py); predicting one period
+        ahead buys that margin. Raises ControllerError where the model fails."""
+        x = np.concatenate([np.asarray(q, float), np.asarray(qd, float)])
+        if self._pred is None:
+            m = self.model
+            self._pred = (pack(m.A0, m.A1, m.B) + (np.ascontiguousarray(m.gc),
+                                                   np.ascontiguousarray(m.K_e),
+                                                   np.ascontiguousarray(m.D)),
+                          np.empty(2 * N), rk4_work())
+        args, out, work = self._pred
+        nsub = max(1, math.ceil(dt / PREDICT_SUBSTEP - 1e-9))
+        status = rk4_hold(*args, x, np.asarray(tau_held, float), float(dt), nsub, out, *work)
+        if status != KERNEL_OK:
+            raise ControllerError(f"prediction failed at q = {np.asarray(q).round(5).tolist()}: "
+                                  "H(q) not positive definite or a non-finite state")
+        return out[:N].copy(), out[N:].copy()
 
     @property
     def kernel_args(self):

@@ -31,6 +31,7 @@ from __future__ import annotations
 import gc
 import sys
 import time
+from collections import deque
 
 import numpy as np
 
@@ -92,6 +93,13 @@ class ControllerNode:
                 raise ParameterError(f"parameter {name} = {v!r}: must be >= 1")
         if not v_max > 0:
             raise ParameterError(f"parameter v_max = {v_max!r}: must be > 0")
+        self.predict_periods = p.get("predict_periods") if realtime else 0
+        if not 0 <= self.predict_periods <= 10:
+            raise ParameterError(f"parameter predict_periods = {self.predict_periods!r}: must "
+                                 "be 0..10")
+        # the commands still in flight when a new one is computed (real time, predict_periods)
+        self._in_flight = deque([np.zeros(2)] * self.predict_periods,
+                                maxlen=max(1, self.predict_periods))
         if delta_bound < 0:
             raise ParameterError(f"parameter delta_bound = {delta_bound!r}: must be > 0 (or 0 = "
                                  "the robot file's)")
@@ -258,6 +266,8 @@ class ControllerNode:
             self.published["desired_state"] += 1
             cache.append((self.pub_des, des))
         self.cache = tuple(cache)
+        if self.predict_periods:
+            self._in_flight.append(np.array(tau, float))
         self.last_stamp = stamp
         self._command_rate.count += 1
 
@@ -334,6 +344,18 @@ class ControllerNode:
                              f"period ({self.period_ns} ns) apart: are plant and controller at "
                              "the same rate?")
         t = (best - self.origin_ns) * 1e-9
+        if self.predict_periods:
+            # delay compensation: this command acts from the plant's next tick on, the ones
+            # sent before still act until then; answer the state the model predicts for then
+            # (Controller.predict; the supervisor judged the measured state above)
+            try:
+                for tau_held in tuple(self._in_flight):
+                    q, qd = self.controller.predict(q, qd, tau_held, self.period_ns * 1e-9)
+            except ControllerError as exc:
+                self.error = f"controller stopped at t = {t:.6f} s: {exc}"
+                self._send_zero(best)
+                return
+            t += self.predict_periods * self.period_ns * 1e-9
         if outcome == "resume" or (first and realtime):
             # (real time, the first command too: a real arm need not be at rest, and
             # delta_d(0) = 0 of Gl. (3.25) only fits one at rest; lock-step keeps Gl. (3.25))

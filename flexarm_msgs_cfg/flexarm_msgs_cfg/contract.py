@@ -173,6 +173,12 @@ PARAMETERS = (
     Param("resume_samples", "int", 10, ("controller",),
           "real-time mode: consecutive valid states after a self-resetting stop (stale, "
           "non-finite, stamps backwards) before commanding resumes"),
+    Param("predict_periods", "int", 0, ("controller",),
+          "real-time mode: answer the state the controller's model predicts this many sample "
+          "periods ahead under the commands still in flight (delay compensation for a driver "
+          "that applies a command from its arrival on: 1); 0 = off, right for the simulated "
+          "plant, which integrates each period with the answer to the state that began it; "
+          "lock-step ignores it"),
     Param("v_max", "double", 10.0, ("controller",),
           "|q'| (Euclidean norm of the 6 velocities, rad/s and m/s) above which the controller "
           "stops, latched (the v_m of Satz 3.1)"),

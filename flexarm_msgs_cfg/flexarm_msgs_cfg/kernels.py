@@ -216,3 +216,41 @@ def accel_packed(ei, ej, a0, a1, Bp, gc, K_e, D, y, tau, qdd, H, L, wv):
         u = tau[i] if i < 2 else 0.0
         rhs[i] = u - (hq[i] - qi) - K_e[i] * y[i] - D[i] * y[N + i] - grav[i]
     return cholesky_solve(H, rhs, qdd, L, N)
+
+
+# ---------------------------------------------------------------------------- RK4
+STATUS_OK, STATUS_NOT_PD, STATUS_NONFINITE = 0, 1, 2
+
+
+def rk4_work():
+    """The work buffers of `rk4_hold` (allocated once per caller, not per step)."""
+    return (np.empty((N, N)), np.empty((N, N)), np.empty((4, N)), np.empty((4, 2 * N)),
+            np.empty(2 * N))
+
+
+@njit
+def rk4_hold(ei, ej, a0, a1, Bp, gc, K_e, D, x, tau, dt, nsub, out, H, L, wv, k, yt):
+    """Advance x = [q, q'] by ``dt`` under constant ``tau`` with ``nsub`` RK4 steps into ``out``.
+
+    H, L, wv, k, yt are work buffers (`rk4_work`). Returns a STATUS_* code; on failure ``out``
+    holds the last good state."""
+    h = dt / nsub
+    for i in range(2 * N):
+        out[i] = x[i]
+    for _ in range(nsub):
+        for stage in range(4):
+            c = 0.0 if stage == 0 else (0.5 * h if stage < 3 else h)
+            for i in range(2 * N):
+                yt[i] = out[i] + c * k[stage - 1, i] if stage > 0 else out[i]
+            for i in range(N):
+                k[stage, i] = yt[N + i]
+            if not accel_packed(ei, ej, a0, a1, Bp, gc, K_e, D, yt, tau, k[stage, N:], H, L, wv):
+                return STATUS_NOT_PD
+        for i in range(2 * N):
+            v = out[i] + h / 6.0 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+            if not math.isfinite(v):
+                return STATUS_NONFINITE
+            yt[i] = v
+        for i in range(2 * N):
+            out[i] = yt[i]
+    return STATUS_OK
