@@ -49,9 +49,10 @@ class Controller:
 
     def predict(self, q, qd, tau_held, dt: float):
         """(q, q') ``dt`` ahead by the controller's model with ``tau_held`` held (RK4, substeps
-        <= PREDICT_SUBSTEP): delay compensation for real time, where the command computed from
-        the state at t_k acts only from the plant's next tick t_k + h on, while the previous
-        command still acts. With the report's gains the sampled law is stable with one period
+        <= PREDICT_SUBSTEP): delay compensation for a real-time driver that applies a command
+        from its arrival on, so the one computed from the state at t_k acts about a period
+        later, the previous command acting until then (not the simulated plant: it
+        integrates each period with the answer to the state that began it). With the report's gains the sampled law is stable with one period
         of command delay but not with two (tests/test_controller.py); predicting one period
         ahead buys that margin. Raises ControllerError where the model fails."""
         x = np.concatenate([np.asarray(q, float), np.asarray(qd, float)])

@@ -345,8 +345,9 @@ class ControllerNode:
                              "the same rate?")
         t = (best - self.origin_ns) * 1e-9
         if self.predict_periods:
-            # delay compensation: this command acts from the plant's next tick on, the ones
-            # sent before still act until then; answer the state the model predicts for then
+            # delay compensation (a driver applying commands from their arrival on): this
+            # command acts predict_periods later, the ones sent before act until then; answer
+            # the state the model predicts for then
             # (Controller.predict; the supervisor judged the measured state above)
             try:
                 for tau_held in tuple(self._in_flight):
