@@ -192,7 +192,10 @@ def test_controller_killed_then_restarted(make_rig):
     second = [c for c in cmds if c[0] > t_restart]
     assert len(first) > 1000 and len(second) > 2000
     last_log = max(c[0] for c in first)        # ~ when the plant got the last command
-    new_log = min(c[0] for c in second)
+    # the stamp of the first state the new controller answered: the recorder may receive its
+    # first commands late (it subscribes a new publisher on discovery, then gets its history),
+    # so their log times can be later than when the plant applied them
+    new_log = min(c[1] for c in second)
     states = [effort_of(d) for _, d in msgs[JS]]
     gap = [(s, e) for s, e in states if last_log < s < new_log]
     assert len(gap) > 1000, "no states recorded while the controller was dead"
