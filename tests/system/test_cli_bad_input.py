@@ -61,6 +61,12 @@ CASES = [
     ("bench-json-unwritable", "bench",
      ["--only", "offline", "--quick", "--json", "/proc/flexarm-test.json"],
      ["--json", "/proc/flexarm-test.json", "cannot write"]),
+    ("bench-soak-duration-zero", "bench", ["--only", "soak", "--soak-duration", "0",
+                                           "--json", "{tmp}/b.json"],
+     ["--soak-duration", "0", "must be > 0"]),
+    ("bench-soak-duration-nan", "bench", ["--only", "soak", "--soak-duration", "nan",
+                                          "--json", "{tmp}/b.json"],
+     ["--soak-duration", "nan", "must be > 0"]),
     # refused before any of the three nodes starts (each would refuse it on its own)
     ("soak-scenario-missing", "soak", ["--scenario", "{tmp}/nope.yaml", "--duration", "5"],
      ["nope.yaml", "not found"]),

@@ -43,6 +43,14 @@ TARGETS = {  # key: (comparison, target, unit)
     "sweep_tasks_per_s_allcores": ("", "", "tasks/s"),
     "sweep_speedup": (">=", 1.8, "allcores / 1 worker"),
     "sweep_task_overhead_ms": ("", "", "ms per task (Dask - plain loop)"),
+    "soak_control_kept_s": (">=", "duration", "s (scripts/soak --load)"),
+    "soak_theta_err_ratio": ("<=", 2, "theta err RMS / lock-step's (--load)"),
+    "soak_lost": ("<=", 0, "messages (--load)"),
+    "soak_control_kept_s_noload": (">=", "duration", "s (no load)"),
+    "soak_theta_err_ratio_noload": ("<=", 2, "theta err RMS / lock-step's (no load)"),
+    "soak_lost_noload": ("<=", 0, "messages (no load)"),
+    "multirate_theta_err_rms": ("", "", "rad (controller 100 Hz, driver 1 kHz, real time)"),
+    "multirate_theta_err_ratio": ("", "", "over the 1 kHz lock-step run's"),
     "estimated_loop_theta_err_ratio": ("<=", 1.5, "theta err RMS on estimates / on true state"),
     "estimator_update_us_median": ("<=", 100, "us"),
     "estimator_max_latency_ms": ("", "", "ms (largest with ratio <= 1.5)"),
@@ -119,7 +127,45 @@ def sweep_figures(quick: bool = False) -> dict:
     return out
 
 
-def run(which: set[str], quick: bool = False, plot_path=None) -> dict:
+def soak_figures(duration: float = 600.0, multirate_duration: float = 60.0,
+                 say=lambda m: None) -> dict:
+    """Issue 8's real-time figures, each from one `scripts/soak` run (1 kHz driver, recording,
+    a private ROS domain): the soak with ``--load`` (one busy process per core) and without,
+    and the controller at 100 Hz under the 1 kHz driver (multi-rate, no load). The recordings
+    go to a temporary directory, removed afterwards (about 23 MB per minute)."""
+    import tempfile
+
+    from .launcher import DomainLock
+    from .soak import run_soak
+    out: dict = {}
+    runs = (("", duration, {"load": True}), ("_noload", duration, {}),
+            ("multirate", multirate_duration, {"controller_rate": 100.0}))
+    for key, seconds, kw in runs:
+        lock = DomainLock(None)
+        try:
+            with tempfile.TemporaryDirectory(prefix="flexarm-bench-soak-") as tmp:
+                say(f"soak{key or ' --load'}: {seconds:g} s {kw}")
+                s = run_soak(Path(tmp), lock.domain_id, seconds, **kw)
+        finally:
+            lock.release()
+        err = s["theta_error"]
+        if key == "multirate":
+            out["multirate_theta_err_rms"] = err["rms_rad"]
+            out["multirate_theta_err_ratio"] = err["ratio"]
+            out["multirate_control_kept_s"] = s["control"]["kept_s"]
+            continue
+        out[f"soak_control_kept_s{key}"] = s["control"]["kept_s"]
+        out[f"soak_theta_err_ratio{key}"] = err["ratio"]
+        out[f"soak_theta_err_rms{key}"] = err["rms_rad"]
+        out[f"soak_lost{key}"] = s["lost"]
+        out[f"soak_latched_stops{key}"] = s["control"]["latched_stops"]
+        out[f"soak_latency_p99_ms{key}"] = s["latency_ms"]["p99"]
+        out[f"soak_missed_fraction{key}"] = s["missed_fraction"]
+    out["soak_duration_s"] = duration
+    return out
+
+
+def run(which: set[str], quick: bool = False, plot_path=None, soak_duration: float = 600.0) -> dict:
     res: dict = {}
     if "offline" in which:
         d = 5.0 if quick else 20.0
@@ -139,6 +185,9 @@ def run(which: set[str], quick: bool = False, plot_path=None) -> dict:
         from ..sim.estimator_figures import figures
         res.update(figures(duration=5.0 if quick else 20.0,
                            latency_duration=3.0 if quick else 10.0, plot_path=plot_path))
+    if "soak" in which:
+        res.update(soak_figures(60.0 if quick else soak_duration, 20.0 if quick else 60.0,
+                                say=lambda m: print(f"bench: {m}", file=sys.stderr, flush=True)))
     if "ros" in which:
         try:
             from . import bench_ros
@@ -181,8 +230,13 @@ def _check_json_path(path: Path) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="scripts/bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", required=True, metavar="PATH", help="write the figures here")
-    p.add_argument("--only", choices=("offline", "delay", "sweep", "ros", "estimator"),
-                   action="append", help="run only this group (repeatable; default: all)")
+    p.add_argument("--only", choices=("offline", "delay", "sweep", "ros", "estimator", "soak"),
+                   action="append", help="run only this group (repeatable; default: all but "
+                   "soak, which takes three real-time runs, about 25 min at the default "
+                   "--soak-duration)")
+    p.add_argument("--soak-duration", type=float, default=600.0, metavar="S",
+                   help="s of each of the two soaks of --only soak (default 600; the "
+                   "multi-rate run takes 60 s)")
     p.add_argument("--quick", action="store_true", help="shorter runs (a smoke check)")
     args = p.parse_args(argv)
     which = set(args.only or ("offline", "delay", "sweep", "ros", "estimator"))
@@ -190,9 +244,14 @@ def main(argv=None) -> int:
     if refused:
         print(f"bench: --json {args.json}: {refused}", file=sys.stderr)
         return 2
+    if not 0 < args.soak_duration < 1e6:
+        print(f"bench: --soak-duration {args.soak_duration:g}: must be > 0 s (and below 1e6)",
+              file=sys.stderr)
+        return 2
     from ..precheck import checkpoint
     checkpoint()                     # first use: the input is checked (precheck.py)
-    res = run(which, args.quick, plot_path=Path(args.json).with_name("estimator_delta.png"))
+    res = run(which, args.quick, plot_path=Path(args.json).with_name("estimator_delta.png"),
+              soak_duration=args.soak_duration)
     res["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
                       "load_avg_1min": os.getloadavg()[0], "quick": args.quick,
                       "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
