@@ -148,6 +148,15 @@ def _construct_float(loader, node):
         return loader.construct_scalar(node)
 
 
+def _construct_int(loader, node):
+    try:
+        return yaml.SafeLoader.construct_yaml_int(loader, node)
+    except ValueError:   # more digits than Python converts (sys.get_int_max_str_digits)
+        raise yaml.constructor.ConstructorError(
+            None, None, f"an integer of {len(node.value)} characters is too long to read",
+            node.start_mark) from None
+
+
 def _construct_mapping(loader, node):
     loader.flatten_mapping(node)
     out, lines, texts = _Map(), {}, {}
@@ -170,6 +179,7 @@ def _construct_mapping(loader, node):
 
 
 StrictLoader.add_constructor("tag:yaml.org,2002:float", _construct_float)
+StrictLoader.add_constructor("tag:yaml.org,2002:int", _construct_int)
 StrictLoader.add_constructor("tag:yaml.org,2002:map", _construct_mapping)
 
 
@@ -383,7 +393,10 @@ def as_number(v: Any) -> float | None:
     since quoting is how YAML says "not a number")."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return None
-    return float(v)
+    try:
+        return float(v)
+    except OverflowError:    # a YAML integer beyond the float range (1 and 400 zeros)
+        return math.inf if v > 0 else -math.inf
 
 
 def check_number(key: str, v: Any, positive: bool = False, nonnegative: bool = False, *,

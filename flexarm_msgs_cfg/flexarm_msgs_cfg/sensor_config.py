@@ -245,7 +245,12 @@ class _Reader:
                     x = math.inf
                 else:
                     self.fail(key, f"expected a number, got {x!r}")
-            x = float(x)
+            try:
+                x = float(x)
+            except OverflowError:    # a YAML integer beyond the float range (1 and 400 zeros)
+                if not allow_inf:
+                    self.fail(key, f"must be finite, got {x!r}")
+                x = math.inf if x > 0 else -math.inf
             if math.isnan(x) or (math.isinf(x) and not allow_inf):
                 self.fail(key, f"must be finite, got {x!r}")
             if positive and not x > 0:

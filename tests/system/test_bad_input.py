@@ -132,6 +132,12 @@ CASES = [
     # ---- numbers
     ("string-number", sub(R, "{value: 9.81, unit: m/s^2}", '{value: "9.81", unit: m/s^2}'), [],
      ["robot.gravity", "'9.81'", "expected a number"]),
+    ("integer-beyond-float", sub(S, "duration: {value: 0.01, unit: s}",
+                                 "duration: {value: 1" + "0" * 400 + ", unit: s}"), [],
+     ["scenario.duration", "1" + "0" * 400, "finite"]),
+    ("integer-too-long", sub(S, "duration: {value: 0.01, unit: s}",
+                             "duration: {value: 1" + "0" * 5000 + ", unit: s}"), [],
+     ["s.yaml:3", "an integer of 5001 characters is too long"]),
     ("duplicate-key", sub(S, "  robot: robot.yaml\n", "  duration: 5\n  robot: robot.yaml\n"), [],
      ["s.yaml", "duplicate key 'duration'", "line 3", "line 4"]),
     ("duplicate-robot-key", sub(R, "      M:    {value: 0.5,    unit: kg}      # link mass\n",

@@ -187,13 +187,19 @@ def test_docs_parameter_table_is_generated_from_the_table():
 
 # ---------------------------------------------------------------------------- the loader
 def test_numbers_in_any_yaml_spelling():
-    from flexarm_msgs_cfg.params import parse_yaml
+    from flexarm_msgs_cfg.params import check_number, parse_yaml
     d = parse_yaml("a: 1e-9\nb: 1_000\nc: .5\nd: +2\ne: -1.5E+3\nf: 1_000.5\ng: .inf\n"
                    "h: '1e-9'\ni: 3.10\n")
     assert d["a"] == 1e-9 and d["b"] == 1000 and d["c"] == 0.5 and d["d"] == 2
     assert d["e"] == -1500.0 and d["f"] == 1000.5 and d["g"] == math.inf
     assert d["h"] == "1e-9"                     # quoted: a string, as YAML says
     assert d.texts["i"] == "3.10"               # the text of a scalar is kept (law: 3.10)
+    big = parse_yaml("a: 1" + "0" * 400 + "\n")["a"]       # an int beyond the float range
+    with pytest.raises(ParameterError, match=r"^a: must be finite, got 10{400}$"):
+        check_number("a", big)
+    with pytest.raises(ParameterError, match=r"^f\.yaml:2: malformed YAML: an integer of 5001 "
+                                             r"characters is too long to read$"):
+        parse_yaml("b: 1\na: 1" + "0" * 5000 + "\n", "f.yaml")   # beyond Python's int limit
 
 
 def test_duplicate_key_names_both_lines():

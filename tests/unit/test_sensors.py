@@ -70,6 +70,7 @@ def test_units_are_honoured(tmp_path):
     ({"encoders": {"rate": 1000, "latency": 0.1}, "estimator": {"history": 0.05}},
      "sensors.estimator.history", "0.05"),
     ({}, "sensors", "no sensor group"),
+    ({"encoders": {"rate": 10 ** 400}}, "sensors.encoders.rate", "must be finite"),
     ({"encoders": {"rate": 1000}, "estimator": {"modal_accel_noise": {"value": 1, "unit": "m"}}},
      "sensors.estimator.modal_accel_noise.unit", "'m'"),
 ])
