@@ -9,6 +9,12 @@ accepts the new controller's commands (its /diagnostics counters), its joint_sta
 nonzero torque, and theta follows the new controller's theta_d. No retry: one restart that is
 never heard fails the test.
 
+The probe measures without disturbing or being starved: a first start of the controller before
+the plant fills the install space's numba cache (a cold compile took over 90 s here), its
+readers are best effort with a bounded history and its DDS threads run SCHED_FIFO one below the
+nodes (a reliable probe in the normal-priority test process stalled for good under load), and
+tracking is judged on 500 samples of both streams received after the plant was seen obeying.
+
 The transports are the ones users get: with LOCALHOST discovery rmw_fastrtps configures shared
 memory + UDPv4 itself (FASTDDS_BUILTIN_TRANSPORTS is ignored then; docs/nodes.md, "Transport").
 """
@@ -31,6 +37,13 @@ pytestmark = pytest.mark.timeout(1800)
 RESTARTS = 20
 SCHED = {"sched_priority": 10}          # ignored (a warning) where not permitted
 WAIT = 90.0                              # per restart: start-up and discovery, a loaded machine
+COMPILE_WAIT = 600.0                     # the first start with a cold numba cache
+# the probe's reader history: the newest second at 1 kHz. The test process's Python thread,
+# starved on the loaded machine, takes fewer samples than the nodes publish (measured: ~25 of
+# 1000 a second); a deeper history made it work through an ever older backlog (a 100 s one
+# had it take 2,189 states stamped in the 90 s after the plant obeyed), a bounded one hands it
+# the newest samples whenever it runs
+PROBE_DEPTH = 1000
 PLANT, CTRL = contract.PLANT_NODE, contract.CONTROLLER_NODE
 
 
@@ -67,29 +80,137 @@ def plant_counter(rig, key) -> int:
     return 0 if d is None else int(d[2].get(key, 0) or 0)
 
 
-def decode(items, since_ns):
-    out = {}
-    for t, data in items:
-        if t > since_ns:
-            rec = cdr.decode_joint_state(data)
-            out[rec.stamp_ns] = rec
-    return out
+PLANT_KEYS = ("sample", "commands_received", "accepted_commands", "rejected_commands",
+              "last_rejection", "in_timeout", "driver_state", "command_timeouts")
+CTRL_KEYS = ("states_received_joint", "states_received_elastic", "answered", "commanding",
+             "fault", "latched", "stops", "published_effort_command")
 
 
-@pytest.mark.xfail(strict=False, reason='failed once in the full suite on the loaded machine (2026-12-16, 20 restarts with a fixed time budget each); passed 20/20 alone')
+def shm_ports(pid: int) -> list:
+    """The Fast DDS shared-memory ports a process has mapped (its own listening port and the
+    ports it writes to)."""
+    try:
+        with open(f"/proc/{pid}/maps") as fh:
+            return sorted({line.split("/dev/shm/")[1].split()[0] for line in fh
+                           if "/dev/shm/fastrtps_port" in line})
+    except OSError:
+        return []
+
+
+def snapshot(rig, plant, ctrl) -> str:
+    """What each side saw, for a failure message: the plant's and the controller's last
+    /diagnostics, the graph as the probe sees it, the shared-memory ports of both processes."""
+    dp, dc = rig.probe.last_diag(PLANT), rig.probe.last_diag(CTRL)
+    g = {f"{t}:{n}": (rig.probe.readers(t, n), rig.probe.writers(t, n))
+         for t, n in (("/joint_states", CTRL), ("/flexarm/effort_command", CTRL),
+                      ("/joint_states", PLANT), ("/flexarm/effort_command", PLANT))}
+    return (f"plant {dp and {k: dp[2].get(k) for k in PLANT_KEYS}}; controller "
+            f"{dc and (dc[1], {k: dc[2].get(k) for k in CTRL_KEYS})}; graph (readers, writers) "
+            f"{g}; shm plant {shm_ports(plant.pid)} controller {shm_ports(ctrl.pid)}")
+
+
+def timeline(rig, js, des, t_start) -> str:
+    """Seconds from the controller's start to: its first /diagnostics at the probe, the plant's
+    first nonzero torque after zero (the plant obeying it), the probe's first desired_state."""
+    def first(items, pred=lambda data: True):
+        return next((round((t - t_start) * 1e-9, 3) for t, data in items
+                     if t > t_start and pred(data)), None)
+    h = rig.probe.diag.get("/" + CTRL, [])
+    d = next((round((t - t_start) * 1e-9, 3) for t, *_ in h if t > t_start), None)
+    zero = [False]                        # the dead controller's ramp ends first
+
+    def new_torque(data) -> bool:
+        nonzero = any(cdr.decode_joint_state(data).effort)
+        zero[0] |= not nonzero
+        return zero[0] and nonzero
+    torque = first(js, new_torque)
+    return f"controller diag {d}, plant torque {torque}, probe desired_state {first(des)}"
+
+
+def dds_threads_fifo(priority: int, tids=None) -> list:
+    """SCHED_FIFO at ``priority`` for the Fast DDS threads of this process (named ``dds.*``:
+    shared-memory and UDP receivers, events), or back to normal scheduling for ``tids`` with
+    ``priority`` 0; returns the thread ids changed. As the recorder beside real-time nodes
+    (launcher.recorder_priority): one below the nodes, so neither the machine's ordinary
+    processes nor the nodes' own load starve the probe's reception (the Python thread that
+    takes the samples stays at normal priority; the readers' deep history holds them)."""
+    changed = []
+    for tid in tids if tids is not None else [int(t) for t in os.listdir("/proc/self/task")]:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as fh:
+                name = fh.read().strip()
+            if tids is None and not name.startswith("dds."):
+                continue
+            os.sched_setscheduler(tid, os.SCHED_FIFO if priority else os.SCHED_OTHER,
+                                  os.sched_param(priority))
+            changed.append(tid)
+        except OSError:               # gone, or not permitted (then normal scheduling)
+            pass
+    return changed
+
+
+def probe_qos():
+    """The probe's readers of joint_states and desired_state: best effort, PROBE_DEPTH deep.
+    The probe only samples the streams; a reliable reader in the (normal-priority) test process
+    starved for a second or two by the SCHED_FIFO nodes and the machine's load loses samples in
+    the transport (its shared-memory port overflows), then delivers nothing newer until the
+    writer's next heartbeat repairs the gap (Fast DDS: every 3 s), and the repair bursts overflow
+    the port again: measured here, 0 joint_states and 0 desired_state for 10 s while the plant
+    obeyed the controller (a best-effort reader in its place: ~500 of each per second)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=PROBE_DEPTH,
+                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+class Decoded:
+    """The samples of a probe's store received after ``since_ns`` (time.time_ns), by stamp,
+    decoded as they arrive (each message once). By receipt, not by stamp: a real-time plant's
+    stamps fall behind the wall clock by the time it slipped in stalls (tick.TickClock.stamp),
+    minutes after a long run on the loaded machine."""
+
+    def __init__(self, store: list, since_ns: int):
+        self.store, self.since_ns, self.n, self.by_stamp = store, since_ns, 0, {}
+
+    def update(self) -> dict:
+        for t, data in self.store[self.n:]:
+            if t > self.since_ns:
+                rec = cdr.decode_joint_state(data)
+                self.by_stamp[rec.stamp_ns] = rec
+        self.n = len(self.store)
+        return self.by_stamp
+
+
+@pytest.mark.xfail(strict=False, reason=(
+    "product failure, recorded 2026-12-16 (loaded machine): restart 6 of 20 never received a "
+    "state (states_received_joint 0 for 64 s, the plant in command timeout) although the probe "
+    "saw its joint_states reader and effort_command writer in the graph; it had taken the "
+    "killed controller's participant id and so its shared-memory port (fastrtps_port25665), "
+    "as restarts 1-5 of that run did, which tracked. Suspected: Fast DDS replacing the dead "
+    "listener's port segment while the plant still writes to its old mapping (PR #4728); not "
+    "fixed yet"))
 def test_controller_restarted_20_times_into_a_running_plant(installed, users_transport,
                                                             ros_domain_id, tmp_path):
     rig = Rig(tmp_path, ros_domain_id, scenario="paper-3.1-sine", duration=3600.0,
               plant={**SCHED, "min_subscribers": 0}, controller=SCHED)
+    fifo = []
     try:
         rig.probe.watch_diagnostics()
-        js = rig.probe.watch("js", "joint_states", qos=contract.qos("reader"))
-        des = rig.probe.watch("des", "desired_state", qos=contract.qos("reader"))
+        js = rig.probe.watch("js", "joint_states", qos=probe_qos())
+        des = rig.probe.watch("des", "desired_state", qos=probe_qos())
+        fifo = dds_threads_fifo(SCHED["sched_priority"] - 1)
+        # a first start compiles the controller's kernels into the install space's numba cache
+        # (measured: over 90 s on the loaded machine); that is a first start, not a restart
+        warm = rig.start_controller()
+        rig.probe.spin_until(lambda: rig.probe.last_diag(CTRL) is not None or not warm.alive(),
+                             COMPILE_WAIT, "the controller's first start (compiling)")
+        assert warm.alive(), warm.text()
+        warm.kill9()
         plant = rig.start_plant()
         rig.probe.spin_until(lambda: plant_counter(rig, "sample") > 0 or not plant.alive(),
                              WAIT, "the plant running")
         assert plant.alive(), plant.text()
-        report = []
+        report, errors = [], []
         for i in range(RESTARTS):
             accepted0 = plant_counter(rig, "accepted_commands")
             t_start = time.time_ns()
@@ -106,29 +227,51 @@ def test_controller_restarted_20_times_into_a_running_plant(installed, users_tra
             try:
                 took = rig.probe.spin_until(tracking, WAIT, f"restart {i}: the plant obeying")
             except TimeoutError as exc:
-                raise AssertionError(f"{exc} (restarts before it: {report}); plant "
-                                     f"diagnostics {rig.probe.last_diag(PLANT)}; controller "
-                                     f"log:\n{ctrl.text()[-3000:]}")
-            rig.probe.spin(0.5)
+                raise AssertionError(f"{exc} (restarts before it: {report}); "
+                                     f"{timeline(rig, js, des, t_start)}; "
+                                     f"{snapshot(rig, plant, ctrl)}; controller "
+                                     f"log:\n{ctrl.text()[-3000:]}") from None
             # the commands reach the arm: nonzero torque in joint_states, theta follows the
-            # new controller's theta_d (its trajectory restarts at its first state)
-            states, desired = decode(js, t_start), decode(des, t_start)
-            common = sorted(set(states) & set(desired))[-500:]
-            assert len(common) >= 400, (i, len(states), len(desired))
-            efforts = np.array([states[s].effort for s in common])
-            assert np.mean(np.abs(efforts).max(axis=1) > 0) > 0.9, i
-            err = max(np.abs(np.asarray(states[s].position)
-                             - np.asarray(desired[s].position)[:2]).max() for s in common)
-            assert err < 0.1, (i, err)                    # rad; 10 deg sine amplitude
+            # new controller's theta_d (its trajectory restarts at its first state), judged on
+            # 500 samples of both streams received after the plant was seen obeying
+            t_obeying = time.time_ns()
+            states, desired = Decoded(js, t_obeying), Decoded(des, t_obeying)
+            try:
+                rig.probe.spin_until(
+                    lambda: len(states.update().keys() & desired.update().keys()) >= 500,
+                    WAIT, f"restart {i}: the probe receiving 500 samples of joint_states and "
+                          "desired_state")
+            except TimeoutError as exc:
+                raise AssertionError(f"{exc}: {len(states.by_stamp)} states, "
+                                     f"{len(desired.by_stamp)} desired; "
+                                     f"{timeline(rig, js, des, t_start)}; "
+                                     f"{snapshot(rig, plant, ctrl)}") from None
+            common = sorted(states.by_stamp.keys() & desired.by_stamp.keys())[-500:]
+            efforts = np.array([states.by_stamp[s].effort for s in common])
+            assert np.mean(np.abs(efforts).max(axis=1) > 0) > 0.9, \
+                f"{i}: {snapshot(rig, plant, ctrl)}"
+            err = max(np.abs(np.asarray(states.by_stamp[s].position)
+                             - np.asarray(desired.by_stamp[s].position)[:2]).max()
+                      for s in common)
+            assert err < 0.1, f"{i}: {err} rad; {snapshot(rig, plant, ctrl)}"   # 10 deg sine
             report.append(round(took, 1))
+            errors.append(round(float(err), 3))
+            print(f"restart {i}: {took:.1f} s; {timeline(rig, js, des, t_start)}; "
+                  f"max |theta - theta_d| {err:.3f} rad", flush=True)
             timeouts0 = plant_counter(rig, "command_timeouts")
             ctrl.kill9()                                  # SIGKILL: nothing cleaned up
-            rig.probe.spin_until(lambda: plant_counter(rig, "command_timeouts") > timeouts0,
-                                 WAIT, f"restart {i}: the plant timing out the dead controller")
+            try:
+                rig.probe.spin_until(lambda: plant_counter(rig, "command_timeouts") > timeouts0,
+                                     WAIT, f"restart {i}: the plant timing out the dead "
+                                           "controller")
+            except TimeoutError as exc:
+                raise AssertionError(f"{exc}; {snapshot(rig, plant, ctrl)}") from None
             del js[:], des[:]                             # bounded memory over 20 rounds
         print(f"seconds from start to tracking, per restart: {report}")
+        print(f"max |theta - theta_d| over the checked samples, per restart (rad): {errors}")
         assert plant.alive()
         assert plant.stop(signal.SIGINT, 60.0) == 0, plant.text()
         assert "Traceback" not in plant.text()
     finally:
         rig.close()
+        dds_threads_fifo(0, fifo)
