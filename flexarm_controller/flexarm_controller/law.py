@@ -33,10 +33,11 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from flexarm_msgs_cfg.jit import njit
+from flexarm_msgs_cfg.jit import njit_fast
 
-from flexarm_msgs_cfg.kernels import (N, NE, NOT_PD, OK, SINGULAR, cholesky_solve,
-                                      coriolis_matrix, coriolis_times, gravity, mass_matrix)
+from flexarm_msgs_cfg.kernels import (N, NE, NOT_PD, OK, SINGULAR, coriolis_matrix,
+                                      coriolis_times, gravity, ldl_factor, ldl_substitute,
+                                      mass_matrix)
 
 LAWS = {"3.1": 0, "3.2": 1}
 DISCRETIZATIONS = {"direct": 0, "sampled": 1}
@@ -104,7 +105,7 @@ def control_output() -> ControlOutput:
 
 class ControllerWork(NamedTuple):
     """Buffers of `control_step` (one per user; no allocation per sample)."""
-    m: np.ndarray    # (6, 6, 6): H, dH/dtheta2, C, L, elimination, H + h G
+    m: np.ndarray    # (6, 6, 6): H, dH/dtheta2, C, LDL^T factor, elimination, H + h G
     v: np.ndarray    # (12, 6) vectors
     e: np.ndarray    # (3, 4) elastic-row vectors
     sub: ControlOutput   # what the delta_d substeps after the first write (discarded)
@@ -115,7 +116,7 @@ def controller_work() -> ControllerWork:
                           control_output())
 
 
-@njit
+@njit_fast
 def controller_step(model, gains, state, t, q, q_dot, traj, out, work):
     """One controller sample, as `Controller.update` and the offline loop run it.
 
@@ -138,7 +139,7 @@ def controller_step(model, gains, state, t, q, q_dot, traj, out, work):
     return st
 
 
-@njit
+@njit_fast
 def control_step(model, gains, state, t, q, q_dot, traj, out, work):
     """The law: torque (3.23) and delta_d'' from (3.24) or (3.57) into out.tau, out.internals.
 
@@ -165,8 +166,13 @@ def control_step(model, gains, state, t, q, q_dot, traj, out, work):
         qr_dot[i] = qdes_dot - Lam[i] * qt[i]
         s[i] = qt_dot[i] + Lam[i] * qt[i]
     mass_matrix(model, q, Hm, T1)
-    # the model is valid only where H is positive definite (SPEC 7): a limit, not a command
-    if not cholesky_solve(Hm, qt, tmp, L, N):
+    # the model is valid only where H is positive definite (SPEC 7): a limit, not a command.
+    # One factorization for that test and the solve with H_dd below: H with the elastic
+    # coordinates first, so the factor's leading 4 x 4 block is H_dd's.
+    for a in range(N):
+        for b in range(a + 1):
+            Ht[a, b] = Hm[(a + 2) % N, (b + 2) % N]
+    if not ldl_factor(Ht, L, N):
         return NOT_PD
     s2 = math.sin(q[1])
     gravity(model, q, grav)
@@ -221,11 +227,7 @@ def control_step(model, gains, state, t, q, q_dot, traj, out, work):
     for k in range(NE):
         i = 2 + k
         rhs[k] = nvec[i] + Wv[i] + Hm[i, 0] * qr_ddot[0] + Hm[i, 1] * qr_ddot[1]
-    for a in range(NE):
-        for b in range(NE):
-            Ht[a, b] = Hm[2 + a, 2 + b]
-    if not cholesky_solve(Ht, rhs, ddr, L, NE):
-        return NOT_PD
+    ldl_substitute(L, rhs, ddr, NE)            # H_dd^-1 rhs (H_dd's factor: see above)
     for k in range(NE):
         ddr[k] = -ddr[k]                       # delta_r''
         qr_ddot[2 + k] = ddr[k]
@@ -248,7 +250,7 @@ def control_step(model, gains, state, t, q, q_dot, traj, out, work):
     return OK
 
 
-@njit
+@njit_fast
 def _solve_general(A, b, x, work):
     """Solve A x = b (6x6) by Gaussian elimination with partial pivoting; False if singular."""
     for i in range(N):

@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flexarm_msgs_cfg.jit import njit
-from flexarm_msgs_cfg.kernels import cholesky_factor
+from flexarm_msgs_cfg.kernels import ldl_factor
 
 SELF_RESETTING = ("stale", "nonfinite", "stamp_backwards")
 LATCHED = ("overspeed", "deflection", "mass_matrix")
@@ -227,7 +227,7 @@ class StateSupervisor:
 @njit
 def _definite_above(A0, A1, B, q, shift, H, L):
     """True if H(q) - shift I is positive definite, i.e. lambda_min(H(q)) > shift (appendix 6:
-    H = A0 + cos(theta2) A1 + sin(theta2) sum_k delta_k B_k; lower triangle, Cholesky)."""
+    H = A0 + cos(theta2) A1 + sin(theta2) sum_k delta_k B_k; lower triangle, LDL^T)."""
     s2, c2 = math.sin(q[1]), math.cos(q[1])
     n = A0.shape[0]
     for i in range(n):
@@ -237,4 +237,4 @@ def _definite_above(A0, A1, B, q, shift, H, L):
                 bq += q[2 + k] * B[k, i, j]
             H[i, j] = A0[i, j] + c2 * A1[i, j] + s2 * bq
         H[i, i] -= shift
-    return cholesky_factor(H, L, n)      # reads the lower triangle; a NaN pivot fails
+    return ldl_factor(H, L, n)           # reads the lower triangle; a NaN pivot fails

@@ -46,6 +46,20 @@ def njit(func):
     return numba.njit(cache=True, error_model="numpy")(func)
 
 
+# The hot kernels' floating-point freedoms (numba's `fastmath` as a set of LLVM flags): fused
+# multiply-add, reassociation (vectorised sums), reciprocals and the sign of zero. Not 'nnan'
+# or 'ninf': the kernels detect a NaN pivot and a non-finite state by comparisons that those
+# flags would let the compiler delete. Results differ from strict IEEE order in the last bits;
+# every user of a kernel (nodes and offline loop) runs the same compiled code, so they agree to
+# the bit with each other.
+FAST_MATH = frozenset({"contract", "reassoc", "arcp", "nsz"})
+
+
+def njit_fast(func):
+    """`njit` with FAST_MATH, for the per-sample kernels of plant and controller."""
+    return numba.njit(cache=True, error_model="numpy", fastmath=set(FAST_MATH))(func)
+
+
 def bind(func, *args):
     """The compiled entry point of the njit function ``func`` for the types of ``args``.
 

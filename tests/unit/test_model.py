@@ -158,9 +158,25 @@ def test_one_status_enumeration_and_typed_errors():
         assert info.value.status is kernels.Status.NOT_PD and info.value.q.shape == (12,)
 
 
-def test_cholesky_reports_loss_of_definiteness():
+def test_ldl_reports_loss_of_definiteness():
     A = np.eye(6)
     A[3, 3] = -1e-3
-    assert not kernels.cholesky_solve(A, np.ones(6), np.empty(6), np.empty((6, 6)), 6)
+    assert not kernels.ldl_solve(A, np.ones(6), np.empty(6), np.empty((6, 6)), 6)
     A[3, 3] = np.nan
-    assert not kernels.cholesky_solve(A, np.ones(6), np.empty(6), np.empty((6, 6)), 6)
+    assert not kernels.ldl_solve(A, np.ones(6), np.empty(6), np.empty((6, 6)), 6)
+
+
+def test_ldl_solves_the_mass_matrix_system(model):
+    """The plant's and the law's solve: H x = b at states across the model's range, against
+    LAPACK; the factor's leading block is that of the leading block of A (the law uses it)."""
+    F = np.empty((6, 6))
+    x, x4 = np.empty(6), np.empty(4)
+    for q, _ in random_states(30, seed=7):
+        H = model.H(q)
+        b = np.random.default_rng(1).normal(size=6)
+        assert kernels.ldl_solve(H, b, x, F, 6)
+        np.testing.assert_allclose(x, np.linalg.solve(H, b), rtol=1e-11,
+                                   atol=1e-11 * np.abs(x).max())
+        kernels.ldl_substitute(F, b[:4], x4, 4)
+        np.testing.assert_allclose(x4, np.linalg.solve(H[:4, :4], b[:4]), rtol=1e-11,
+                                   atol=1e-11 * np.abs(x4).max())
