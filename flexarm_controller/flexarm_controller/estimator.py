@@ -27,6 +27,7 @@ only the robot model and the sensor file of flexarm_msgs_cfg.
 """
 from __future__ import annotations
 
+import heapq
 import math
 
 import numpy as np
@@ -512,7 +513,9 @@ class EstimatorTicks:
     every announced sample, in order, whose readings are in: in lock-step (``wait=True``) that
     is every reading the sensor file's schedule (`sensor_config.GroupClock`) makes arrive by
     the sample's stamp, so the estimates do not depend on message timing; in real time, what
-    has come.
+    has come and is stamped at or before the sample (a reading stamped later waits for its
+    sample: after a stall the node gets a backlog of samples and readings at once, and each
+    sample is estimated with the readings of its own time, none dropped as "from the future").
 
     ``t0_ns``: the stamp of the initial state x0 (0 in lock-step); None (real time, whose
     stamps are the wall clock): the first announced sample's stamp, so the filter starts there
@@ -528,6 +531,7 @@ class EstimatorTicks:
         self._expected = deque()      # (arrival_ns, channel, stamp_ns) the schedule promises
         self._have = {}               # (channel, stamp_ns) -> value
         self._ticks = deque()         # (stamp_ns, tau, {(channel, stamp): True} awaited)
+        self._pending = []            # real time: heap of (stamp_ns, channel, value)
         self.late_readings = 0        # readings for a sample already estimated
 
     def _start(self, t0_ns: int) -> None:
@@ -538,12 +542,18 @@ class EstimatorTicks:
                          for g in self._clocks}
 
     def reading(self, channel: int, stamp_ns: int, value: float) -> None:
-        self._have[(int(channel), int(stamp_ns))] = float(value)
+        if self.wait:
+            self._have[(int(channel), int(stamp_ns))] = float(value)
+        else:
+            heapq.heappush(self._pending, (int(stamp_ns), int(channel), float(value)))
 
     def tick(self, stamp_ns: int, tau_applied) -> None:
         stamp_ns = int(stamp_ns)
         if self._clocks is None:
             self._start(stamp_ns)
+        if not self.wait:             # real time: no schedule to wait for
+            self._ticks.append((stamp_ns, np.array(tau_applied, float), ()))
+            return
         for g, clk in self._clocks.items():
             if clk.due(stamp_ns):
                 for ch in self._members[g]:
@@ -565,10 +575,15 @@ class EstimatorTicks:
             if self.wait and any(k not in self._have for k in awaited):
                 break
             self._ticks.popleft()
-            for key in (awaited if self.wait else list(self._have)):
-                if key in self._have:
-                    v = self._have.pop(key)
-                    self.est.add(key[1], [key[0]], [v])
+            if self.wait:
+                for key in awaited:
+                    if key in self._have:
+                        self.est.add(key[1], [key[0]], [self._have.pop(key)])
+            else:
+                pend = self._pending
+                while pend and pend[0][0] <= stamp:
+                    st, ch, v = heapq.heappop(pend)
+                    self.est.add(st, [ch], [v])
             x, P = self.est.update(stamp, tau)
             out.append((stamp, x.copy(), P.copy()))
         return out

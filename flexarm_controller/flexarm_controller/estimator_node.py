@@ -19,15 +19,23 @@ Run the controller with ``-r joint_states:=flexarm/estimate/joint_states -r
 flexarm/elastic_states:=flexarm/estimate/elastic_states``. Parameters: ``scenario``, ``rate``
 (0: the scenario's), ``mode`` (lockstep: each estimate waits for every reading the sensor
 file's schedule makes arrive by its stamp, so runs repeat; realtime: what has come),
-``sensors`` (sensor file). The EKF is `estimator.Estimator` (ROS-free), driven by
-`estimator.EstimatorTicks`.
+``sensors`` (sensor file), ``sched_priority`` (real time: SCHED_FIFO at this priority where
+permitted, as the plant and the controller; 0 = normal scheduling). The EKF is
+`estimator.Estimator` (ROS-free), driven by `estimator.EstimatorTicks`.
+
+Real time: the node sits in the loop between the driver and the controller, so it runs like
+them (SCHED_FIFO, fine timer slack, start-up objects frozen out of the collector's way), and it
+reads every state sample and every reading (`contract.qos("estimator")`: as deep as the
+writers' history): after a stall it catches up in stamp order, each sample predicted with its
+own torque, instead of keeping the newest 10 and predicting across the gap with the last one.
 """
 from __future__ import annotations
 
 import sys
 
 from flexarm_msgs_cfg import cdr, contract
-from flexarm_msgs_cfg.node_support import STOP, WaitLoop, finish_publishers, run_main
+from flexarm_msgs_cfg.node_support import (STOP, WaitLoop, fine_timer_slack, finish_publishers,
+                                           realtime_scheduling, run_main)
 from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES, N
 from flexarm_msgs_cfg.scenario import load_scenario
@@ -35,7 +43,7 @@ from flexarm_msgs_cfg.sensor_config import channel_topic, load_sensors
 
 from .estimator import Estimator, EstimatorError, EstimatorTicks
 
-NODE = "flexarm_estimator"
+NODE = contract.ESTIMATOR_NODE
 EST_JOINT_STATES = contract.ESTIMATE_JOINT_STATES
 EST_ELASTIC_STATES = contract.ESTIMATE_ELASTIC_STATES
 EST_COVARIANCE = contract.ESTIMATE_COVARIANCE
@@ -50,11 +58,16 @@ class EstimatorNode:
         n = self.node = Node(NODE)
         get = {}
         for name, default in (("scenario", "paper-3.2-sine"), ("mode", "lockstep"),
-                              ("rate", 0.0), ("sensors", "realistic")):
+                              ("rate", 0.0), ("sensors", "realistic"),
+                              ("sched_priority", contract.default("sched_priority"))):
             n.declare_parameter(name, default)
             get[name] = n.get_parameter(name).value
         if get["mode"] not in contract.MODES:
             raise ParameterError(f"parameter mode = {get['mode']!r}: not one of {list(contract.MODES)}")
+        prio = get["sched_priority"]
+        if not (isinstance(prio, int) and not isinstance(prio, bool) and 0 <= prio <= 99):
+            raise ParameterError(f"parameter sched_priority = {prio!r}: must be an integer in "
+                                 "0..99 (0 = normal scheduling)")
         scen = load_scenario(get["scenario"])
         if get["rate"]:
             scen = scen.with_overrides(rate_hz=float(get["rate"]))
@@ -72,13 +85,12 @@ class EstimatorNode:
         self.js_codec = cdr.JointStateCodec(JOINT_NAMES, contract.TOPICS["joint_states"].fields)
         self.es_codec = cdr.JointStateCodec(MODE_NAMES, contract.TOPICS["elastic_states"].fields)
         self.cov_codec = cdr.CovarianceCodec(2 * N)
-        dq, rq = contract.qos("data"), contract.qos("reader")
+        # every sample read (its torque, each reading), none overwritten unread in a stall
+        dq, rq = contract.qos("data"), contract.qos("estimator")
         self.pub_js = n.create_publisher(JointState, EST_JOINT_STATES, dq)
         self.pub_es = n.create_publisher(JointState, EST_ELASTIC_STATES, dq)
         self.pub_cov = n.create_publisher(Float64MultiArray, EST_COVARIANCE, dq)
         self.loop = WaitLoop(n)
-        from rclpy.serialization import deserialize_message
-        self._deser = deserialize_message
         types = {"encoders": JointState, "tip_deflection": PointStamped,
                  "tip_slope": Vector3Stamped, "tip_gyros": Imu}
         topics = {}
@@ -96,28 +108,53 @@ class EstimatorNode:
         self.loop.subs.append((self.sub_es, lambda data, info: None))
         self.estimates = 0
         self.errors = 0
+        if not lockstep:
+            self._prepare_realtime(prio)
+
+    def _prepare_realtime(self, priority: int) -> None:
+        """As the plant and the controller (`NodeShell.prepare_run`): fine timer slack,
+        SCHED_FIFO for every thread (the DDS threads exist now), the start-up objects frozen
+        out of the collector's way. Without it this node, the only one in the loop at normal
+        priority, was descheduled for 15-90 ms at a time on a loaded machine."""
+        fine_timer_slack()
+        why = realtime_scheduling(priority) if priority else ""
+        if why:
+            self.node.get_logger().warning(f"{why}; running with normal scheduling")
+        import gc
+        gc.collect()
+        gc.freeze()
 
     def _reader(self, mtype, chans):
         group = self.channels[chans[0]].group
+        ticks = self.ticks
+        if group == "encoders":
+            joints = [(k, f"joint{self.channels[k].index + 1}") for k in chans]
 
-        def handle(data: bytes, info) -> None:
+            def encoders(data: bytes, info) -> None:
+                try:
+                    rec = cdr.decode_joint_state(data)
+                except cdr.CdrError:
+                    self.errors += 1
+                    return
+                by_joint = dict(zip(rec.names, rec.position))
+                for k, name in joints:
+                    v = by_joint.get(name)
+                    if v is not None:
+                        ticks.reading(k, rec.stamp_ns, v)
+            return encoders
+        # the CDR bytes read in place (a reading every sample per channel: rclpy's
+        # deserialize_message built a whole message object for one double)
+        index, count = cdr.SENSOR_FIELDS[f"{mtype.__module__.split('.')[0]}/msg/{mtype.__name__}"]
+        k = chans[0]
+
+        def reading(data: bytes, info) -> None:
             try:
-                m = self._deser(data, mtype)
-            except Exception:
+                stamp, v = cdr.decode_stamped_double(data, index, count)
+            except cdr.CdrError:
                 self.errors += 1
                 return
-            stamp = cdr.stamp_to_ns(m.header.stamp.sec, m.header.stamp.nanosec)
-            if group == "encoders":
-                by_joint = dict(zip(m.name, m.position))
-                for k in chans:
-                    v = by_joint.get(f"joint{self.channels[k].index + 1}")
-                    if v is not None:
-                        self.ticks.reading(k, stamp, v)
-                return
-            v = (m.point.y if group == "tip_deflection" else
-                 m.vector.z if group == "tip_slope" else m.angular_velocity.z)
-            self.ticks.reading(chans[0], stamp, v)
-        return handle
+            ticks.reading(k, stamp, v)
+        return reading
 
     def _on_state(self, data: bytes, info) -> None:
         try:

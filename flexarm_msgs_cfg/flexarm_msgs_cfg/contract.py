@@ -34,6 +34,7 @@ __all__ = ["JOINT_NAMES", "MODE_NAMES", "COORD_NAMES"]
 # ---------------------------------------------------------------------------- nodes
 PLANT_NODE = "flexarm_plant"
 CONTROLLER_NODE = "flexarm_controller"
+ESTIMATOR_NODE = "flexarm_estimator"      # sensors -> states (issue 9)
 
 # ---------------------------------------------------------------------------- topics
 JOINT_STATES = "joint_states"                        # plant -> controller: theta, theta', effort
@@ -91,6 +92,12 @@ READER_DEPTH = 10        # a node's reader of the data topics (the ROS default d
 # few ms lost its oldest 10 uncounted). 100 = a 100 ms stall of a 1 kHz controller, whose
 # backlog (~20 us a command) the plant judges in a few ms.
 COMMAND_READER_DEPTH = 100
+# the estimator node's readers of /joint_states and the sensor topics (issue 9): every sample is
+# needed (each state's torque drives the prediction, each reading is a measurement), so they keep
+# as much as the writers do: a stall of the node up to QOS_DEPTH samples (4 s at 1 kHz) is
+# caught up in stamp order, not dropped (with READER_DEPTH 10 a 15-90 ms stall lost all but the
+# newest 10 states and the filter predicted across the gap with the last torque)
+ESTIMATOR_READER_DEPTH = QOS_DEPTH
 MARKER_DEPTH = 10        # latched markers: a recorder lagging a few marker periods loses none
 RECORDER_DEPTH = 100000  # a recorder's reader history (never overwrites what it has not taken)
 
@@ -99,7 +106,9 @@ def qos(kind: str = "data"):
     """rclpy QoSProfile: "data" (what the nodes publish on the state and command topics:
     reliable, keep-last QOS_DEPTH, volatile), "reader" (what the nodes subscribe with: reliable,
     keep-last READER_DEPTH, volatile), "commands" (the plant's reader of the command topics:
-    like "reader", keep-last COMMAND_READER_DEPTH, so a burst is judged whole), "recorder" (a
+    like "reader", keep-last COMMAND_READER_DEPTH, so a burst is judged whole), "estimator"
+    (the estimator node's readers: like "reader", keep-last ESTIMATOR_READER_DEPTH, so a stall
+    is caught up, every sample used), "recorder" (a
     logging reader of the data topics: volatile like "reader", deep history, so a slow reader
     drops nothing it has received), "clock"
     (reliable keep-last 10, volatile, like Gazebo's /clock), "diagnostics" (reliable, 10,
@@ -107,6 +116,7 @@ def qos(kind: str = "data"):
     opened late still gets the arm's latest shape)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     depth = {"data": QOS_DEPTH, "reader": READER_DEPTH, "commands": COMMAND_READER_DEPTH,
+             "estimator": ESTIMATOR_READER_DEPTH,
              "recorder": RECORDER_DEPTH,
              "markers": MARKER_DEPTH, "clock": 10, "diagnostics": 10}
     if kind not in depth:

@@ -72,6 +72,9 @@ CASES = [
      ["nope.yaml", "not found"]),
     ("soak-rate-not-whole-ns", "soak", ["--rate", "3000", "--duration", "5"],
      ["--rate", "3000", "whole number of nanoseconds"]),
+    # the sensor file, refused before any node starts (as scripts/run --sensors)
+    ("soak-sensors-missing", "soak", ["--sensors", "{tmp}/nope.yaml", "--duration", "5"],
+     ["nope.yaml", "not found"]),
 ]
 
 

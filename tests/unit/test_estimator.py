@@ -261,3 +261,61 @@ def test_node_core_real_time_starts_at_the_first_sample():
     a, b = (np.array([g[1] for g in got[o]]) for o in (0, T0))
     np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
     assert np.abs(a[-1] - xs[-1]).max() < 1e-2        # and they track the arm
+
+
+def test_node_core_real_time_catches_up_after_a_stall():
+    """Real time (wait=False): a node that was not run for 40 samples gets their state samples
+    and readings at once, the readings in any order. Each sample is then estimated with its own
+    torque and the readings stamped by it (none dropped as "from the future", none lost), so
+    from the end of the stall on the estimates equal those of the same messages delivered on
+    time (within the stall they are the better ones: they have the readings of their own
+    stamp, which on time arrive a sample later)."""
+    from flexarm_controller.estimator import EstimatorTicks
+    from flexarm_plant.sensors import SensorStream
+    cfg = load_sensors("realistic")
+    dt_ns = 1_000_000
+    xs, us = _open_loop(100, dt_ns)
+    stall = range(30, 70)                # samples whose messages wait until sample 70
+
+    def run(stalled):
+        stream = SensorStream(cfg, MODEL)
+        stream.reset(0)
+        ticks = EstimatorTicks(Estimator(MODEL, cfg, 1000.0, check=False), xs[0], 0,
+                               wait=False)
+        backlog, out = [], []
+        rng = np.random.default_rng(3)
+        for k, x in enumerate(xs):
+            t = k * dt_ns
+            msgs = [("r", ch, s.stamp_ns, v) for s in stream.due(t, x)
+                    for ch, v in zip(s.channels, s.values)]
+            msgs.append(("t", t, us[k - 1] if k else np.zeros(2)))
+            if stalled and k in stall:
+                backlog += msgs
+                continue
+            if backlog:                  # the node runs again: the whole backlog at once
+                msgs = backlog + msgs
+                readings = [m for m in msgs if m[0] == "r"]
+                rng.shuffle(readings)    # DDS keeps order per topic only
+                msgs = readings + [m for m in msgs if m[0] == "t"]
+                backlog = []
+            for m in msgs:
+                if m[0] == "r":
+                    ticks.reading(m[1], m[2], m[3])
+                else:
+                    ticks.tick(m[1], m[2])
+            out += ticks.ready()
+        return out, ticks.est.counter_dict()
+    on_time, c_on = run(False)
+    stalled, c_st = run(True)
+    assert [g[0] for g in stalled] == [g[0] for g in on_time] == \
+        [k * dt_ns for k in range(len(xs))]
+    assert c_st["dropped_future"] == c_st["dropped_old"] == 0
+    assert c_st["accepted"] == c_on["accepted"]
+    a, b = (np.array([g[1] for g in r]) for r in (stalled, on_time))
+    before, after = slice(0, stall.start), slice(stall.stop, None)
+    np.testing.assert_allclose(a[before], b[before], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(a[after], b[after], rtol=1e-9, atol=1e-12)
+    # within the stall: estimates of the arm, each sample's own (not one repeated)
+    truth = np.array(xs)[stall]
+    assert np.abs(a[stall] - truth)[:, :2].max() < 1e-3
+    assert np.abs(a[stall] - b[stall]).max() < 1e-3

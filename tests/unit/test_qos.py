@@ -24,7 +24,8 @@ def test_state_and_command_topics_are_latest_value(kind, max_depth):
 
 
 def test_only_markers_are_latched():
-    kinds = ("data", "reader", "commands", "recorder", "clock", "diagnostics", "markers")
+    kinds = ("data", "reader", "commands", "estimator", "recorder", "clock", "diagnostics",
+             "markers")
     latched = {k for k in kinds if contract.qos(k).durability == DurabilityPolicy.TRANSIENT_LOCAL}
     assert latched == {"markers"}
     with pytest.raises(ValueError):
@@ -32,7 +33,7 @@ def test_only_markers_are_latched():
 
 
 @pytest.mark.parametrize("writer, reader", [("data", "reader"), ("data", "commands"),
-                                            ("data", "recorder"),
+                                            ("data", "recorder"), ("data", "estimator"),
                                             ("markers", "reader"), ("markers", "recorder")])
 def test_writers_match_the_readers(writer, reader):
     # WARNING: rcl cannot tell for policies left at system_default (liveliness); ERROR: no match
@@ -50,3 +51,13 @@ def test_recorder_reader_matches_and_is_volatile_unless_all_latched(writer):
     latched_reader.durability = DurabilityPolicy.TRANSIENT_LOCAL
     if offered.durability == DurabilityPolicy.VOLATILE:    # what check_driver's command_input
         assert qos_check_compatible(offered, latched_reader)[0] == QoSCompatibility.ERROR
+
+
+def test_estimator_reads_every_sample_the_writers_keep():
+    """The estimator node needs every state sample (its torque) and every reading: its readers
+    keep as much as the writers' history, so a stall of the node that the writers bridge is
+    caught up, not overwritten unread (issue 9); volatile like every node's reader."""
+    q = contract.qos("estimator")
+    assert q.history == HistoryPolicy.KEEP_LAST and q.depth >= contract.qos("data").depth
+    assert q.durability == DurabilityPolicy.VOLATILE
+    assert q.reliability == ReliabilityPolicy.RELIABLE

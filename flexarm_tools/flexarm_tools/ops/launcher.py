@@ -337,7 +337,7 @@ def write_params(path: Path, scen, mode: str, extra_plant: dict, sensors: str | 
         # feedback K (x - x0) with the TRUE modal state would have what no real driver has
         # (docs/estimator.md); with sensors it takes the plain effort, as the offline loop does
         doc["flexarm_plant"]["ros__parameters"]["accept"] = "effort"
-        doc["flexarm_estimator"] = {"ros__parameters": {**common, "sensors": sensors}}
+        doc[contract.ESTIMATOR_NODE] = {"ros__parameters": {**common, "sensors": sensors}}
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
 
 

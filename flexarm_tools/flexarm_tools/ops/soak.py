@@ -1,7 +1,8 @@
 """scripts/soak: a long real-time run of both nodes with recording, checked for leaks and loss.
 
     scripts/soak [--duration 600] [--load] [--rate 1000] [--controller-rate HZ]
-                 [--command feedback|effort] [--scenario paper-3.2-sine]
+                 [--command feedback|effort] [--sensors ideal|realistic|FILE]
+                 [--scenario paper-3.2-sine]
                  [--discretization sampled] [--out DIR] [--domain-id N] [--json PATH]
 
 ``scripts/soak --duration 600 --load`` is the figure of issue 8 (real time that keeps the arm
@@ -37,6 +38,18 @@ SIGINT, the recording is read back (rosbags AnyReader) and one JSON summary is p
   issue8          the target of issue 8: control kept for the whole run, theta error RMS <=
                   2 x the lock-step run's, 0 messages lost (a verdict line on stderr too)
 
+``--sensors FILE`` (issue 9): as scripts/run --sensors, the plant in sensor mode (readings on
+flexarm/sensors/*, plain effort commands only), the estimator node between it and the
+controller (which reads the estimates, flexarm/estimate/*); the estimator runs like the nodes
+(SCHED_FIFO, ``sched_priority``). The summary then has
+
+  estimator       sensors, rows (state samples after the warm-up), rows_with_estimate and
+                  their fraction, RMS estimation error per coordinate (estimate against the true
+                  state of the same stamp, from the recording), the estimator's exit code
+  theta_error     the reference is then the lock-step run on the same sensors (the offline loop
+                  on estimates, `observed_loop`, which lock-step equals to the bit);
+                  lockstep_true_state_rms_rad: the lock-step run on the true state
+
 Exit code 0 if ok, else 1. `Rig` and `Probe` are the building blocks (tests/ros/test_faults.py uses
 them to inject faults into the same set-up).
 """
@@ -66,6 +79,9 @@ STATE_TOPICS = ("/" + contract.JOINT_STATES, "/" + contract.ELASTIC_STATES)
 # (flexarm/feedback_command is not in the recorder's topics: not waited for, not counted)
 COMMAND_TOPICS = ("/" + contract.EFFORT_COMMAND, "/" + contract.EFFORT_CONTROLLER_COMMANDS,
                   "/" + contract.DESIRED_STATE)
+# the estimator node's (issue 9): the controller reads these instead of STATE_TOPICS
+ESTIMATOR_NODE = contract.ESTIMATOR_NODE
+ESTIMATE_TOPICS = ("/" + contract.ESTIMATE_JOINT_STATES, "/" + contract.ESTIMATE_ELASTIC_STATES)
 ERROR_RATIO_TARGET = 2.0       # issue 8: theta error RMS <= 2 x the lock-step run's
 START_TIMEOUT = 180.0
 
@@ -300,7 +316,10 @@ class Rig:
     def __init__(self, out: Path, domain_id: int, scenario: str = "paper-3.2-sine",
                  rate: float = 1000.0, discretization: str = "sampled", duration: float = 30.0,
                  plant: dict | None = None, controller: dict | None = None,
-                 root: Path | None = None):
+                 root: Path | None = None, sensors: str | None = None,
+                 estimator: dict | None = None):
+        """``sensors``: the plant in sensor mode and the estimator node between it and the
+        controller (as scripts/run --sensors); ``estimator``: its extra parameters."""
         self.root = root or find_root()
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -314,13 +333,22 @@ class Rig:
                              "stats_file": str(self.plant_stats), **(plant or {})}
         self.controller_params = {**common, "discretization": discretization,
                                   "stats_file": str(self.controller_stats), **(controller or {})}
+        self.sensors = sensors
+        self.estimator_params = None
+        if sensors:
+            # the controller's x0 is an estimate: the simulated driver takes the plain effort
+            # (a local feedback closed with the true modal state is what no real driver has;
+            # launcher.write_params, docs/estimator.md)
+            self.plant_params.update(sensors=sensors, accept="effort")
+            self.estimator_params = {**common, "sensors": sensors, **(estimator or {})}
         self.procs: dict[str, Proc] = {}
         self.probe = Probe(domain_id)
         self._n = {}
 
     def _params_file(self, name: str, params: dict) -> Path:
         k = self._n[name] = self._n.get(name, 0) + 1
-        node = {"plant": contract.PLANT_NODE, "controller": contract.CONTROLLER_NODE}[name]
+        node = {"plant": contract.PLANT_NODE, "controller": contract.CONTROLLER_NODE,
+                "estimator": ESTIMATOR_NODE}[name]
         path = self.out / f"{name}_params_{k}.yaml"
         path.write_text(yaml.safe_dump({node: {"ros__parameters": params}}, sort_keys=False))
         return path
@@ -334,9 +362,20 @@ class Rig:
 
     def start_controller(self, **params) -> Proc:
         f = self._params_file("controller", {**self.controller_params, **params})
+        # with sensors the controller, unchanged, reads the estimator's states
+        remap = ["-r", f"{contract.JOINT_STATES}:={contract.ESTIMATE_JOINT_STATES}",
+                 "-r", f"{contract.ELASTIC_STATES}:={contract.ESTIMATE_ELASTIC_STATES}"] \
+            if self.sensors else []
         p = Proc("controller", executable(self.root, "flexarm_controller", "controller_node")
-                 + ["--ros-args", "--params-file", str(f)], self.env, self.out)
+                 + ["--ros-args", "--params-file", str(f), *remap], self.env, self.out)
         self.procs["controller"] = p
+        return p
+
+    def start_estimator(self, **params) -> Proc:
+        f = self._params_file("estimator", {**self.estimator_params, **params})
+        p = Proc("estimator", executable(self.root, "flexarm_controller", "estimator_node")
+                 + ["--ros-args", "--params-file", str(f)], self.env, self.out)
+        self.procs["estimator"] = p
         return p
 
     def start_plant(self, **params) -> Proc:
@@ -367,17 +406,24 @@ class Rig:
         topics (so the recording is complete from the first sample)."""
         if record:
             self.start_recorder()
+        if self.sensors:
+            est = self.start_estimator()
+            self.wait_readers(STATE_TOPICS, ESTIMATOR_NODE)
+            if not est.alive():
+                raise RuntimeError(f"the estimator exited:\n{est.text()}")
         ctrl = self.start_controller(**(controller or {}))
-        self.wait_readers(STATE_TOPICS, contract.CONTROLLER_NODE)
+        self.wait_readers(ESTIMATE_TOPICS if self.sensors else STATE_TOPICS,
+                          contract.CONTROLLER_NODE)
         if record:
-            self.wait_recording(COMMAND_TOPICS)
+            self.wait_recording(COMMAND_TOPICS + (ESTIMATE_TOPICS if self.sensors else ()))
         if not ctrl.alive():
             raise RuntimeError(f"the controller exited:\n{ctrl.text()}")
+        # the state topics' readers: the controller, or with sensors the estimator; + recorder
         self.start_plant(min_subscribers=2 if record else 1, **(plant or {}))
 
     def stop_all(self, timeout: float = 30.0) -> dict:
         """SIGINT to every process still running (plant first, recorder last)."""
-        for name in ("plant", "controller", "recorder"):
+        for name in ("plant", "estimator", "controller", "recorder"):
             p = self.procs.get(name)
             if p is not None and p.returncode is None:
                 p.stop(signal.SIGINT, timeout)
@@ -509,19 +555,83 @@ def theta_error_rms(mcap: Path, warmup_s: float) -> tuple[float, int]:
 
 
 def lockstep_theta_error_rms(scenario: str, rate: float, discretization: str, duration: float,
-                             warmup_s: float) -> float:
+                             warmup_s: float, sensors: str | None = None) -> float:
     """The same of the lock-step run at the plant's rate (the offline simulator, which
-    lock-step equals to the bit)."""
+    lock-step equals to the bit); with ``sensors`` the lock-step run on estimates (the offline
+    loop on that sensor file's estimates, `observed_loop.simulate_observed`, which lock-step
+    through the estimator node equals, tests/ros/test_estimator_node.py)."""
     import numpy as np
     from flexarm_msgs_cfg.scenario import load_scenario
     from flexarm_tools.sim.simulation import COL, simulate
     scen = load_scenario(scenario).with_overrides(duration=duration, rate_hz=rate,
                                                   discretization=discretization)
-    log = simulate(scen).log
+    if sensors:
+        from flexarm_tools.sim.observed_loop import simulate_observed
+        from flexarm_tools.sim.observer import make_observer
+        res = simulate_observed(scen, make_observer(sensors, scen))
+        if res.error:
+            raise RuntimeError(f"the lock-step run on estimates: {res.error}")
+        log = res.log
+    else:
+        log = simulate(scen).log
     keep = log[:, COL["t"]] >= warmup_s
     err = log[keep][:, [COL["theta1"], COL["theta2"]]] - \
         log[keep][:, [COL["theta_d1"], COL["theta_d2"]]]
     return float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))) if len(err) else float("nan")
+
+
+_STATE_NAMES = ("theta1", "theta2", "delta11", "delta12", "delta21", "delta22",
+                "dtheta1", "dtheta2", "ddelta11", "ddelta12", "ddelta21", "ddelta22")
+
+
+def estimate_error(mcap: Path, warmup_s: float) -> dict:
+    """The estimator's figures from a recording (one pass, arrays only: a 600 s run has 600 000
+    samples per topic): of the state samples after ``warmup_s`` how many have an estimate
+    (flexarm/estimate/joint_states and elastic_states of the same stamp), and the RMS of
+    estimate - true state per coordinate over those."""
+    from array import array
+    import numpy as np
+    from flexarm_msgs_cfg import cdr
+    from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES
+    from flexarm_tools.recording.reader import messages
+    which = {"/" + contract.JOINT_STATES: ("js", JOINT_NAMES),
+             "/" + contract.ELASTIC_STATES: ("es", MODE_NAMES),
+             "/" + contract.ESTIMATE_JOINT_STATES: ("ejs", JOINT_NAMES),
+             "/" + contract.ESTIMATE_ELASTIC_STATES: ("ees", MODE_NAMES)}
+    stamps = {k: array("q") for k, _ in which.values()}
+    values = {k: array("d") for k, _ in which.values()}
+    for _schema, channel, message in messages(mcap, topics=list(which)):
+        key, names = which[channel.topic]
+        try:
+            r = cdr.decode_joint_state(message.data)
+            pos = cdr.reorder_by_name(r.names, r.position, names, "position")
+            vel = cdr.reorder_by_name(r.names, r.velocity, names, "velocity")
+        except cdr.CdrError:
+            continue
+        stamps[key].append(r.stamp_ns)
+        values[key].extend(pos)
+        values[key].extend(vel)
+
+    def state(kj, ke):
+        """(sorted stamps with both halves, their states [theta, delta, theta', delta'])."""
+        sj, se = (np.frombuffer(stamps[k], np.int64) for k in (kj, ke))
+        vj = np.frombuffer(values[kj]).reshape(-1, 4)
+        ve = np.frombuffer(values[ke]).reshape(-1, 8)
+        both, ij, ie = np.intersect1d(sj, se, return_indices=True)
+        return both, np.hstack([vj[ij, :2], ve[ie, :4], vj[ij, 2:], ve[ie, 4:]])
+    t, x = state("js", "es")
+    te, xe = state("ejs", "ees")
+    if not len(t):
+        return {"rows": 0, "rows_with_estimate": 0, "fraction": float("nan"), "rms": {}}
+    keep = t >= t[0] + int(warmup_s * 1e9)
+    t, x = t[keep], x[keep]
+    have = np.isin(t, te)
+    err = xe[np.searchsorted(te, t[have])] - x[have]
+    rms = {n: float(np.sqrt(np.mean(err[:, i] ** 2))) for i, n in enumerate(_STATE_NAMES)} \
+        if have.any() else {}
+    return {"rows": int(len(t)), "rows_with_estimate": int(have.sum()),
+            "fraction": round(float(have.mean()), 6) if len(t) else float("nan"),
+            "rms": rms, "estimates_recorded": int(len(te))}
 
 
 # ---------------------------------------------------------------------------- the soak
@@ -529,19 +639,22 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
              scenario: str = "paper-3.2-sine", discretization: str = "sampled",
              warmup: float | None = None, node_params: dict | None = None,
              say=lambda m: None, load: bool = False, controller_rate: float | None = None,
-             command: str = "feedback") -> dict:
+             command: str = "feedback", sensors: str | None = None) -> dict:
     """One soak run; returns the summary (see the module docstring). ``node_params``: extra
-    parameters of both nodes (e.g. sched_priority); ``load``: one busy process per core;
+    parameters of the nodes (e.g. sched_priority); ``load``: one busy process per core;
     ``controller_rate``: the controller slower than the plant (multi-rate); ``command``:
-    feedback (the plant takes the feedback command) or effort (plain effort only)."""
+    feedback (the plant takes the feedback command) or effort (plain effort only);
+    ``sensors``: a sensor file, the estimator node between the sensors and the controller
+    (the plant then takes plain efforts only, whatever ``command``)."""
     warmup = min(10.0, duration / 6.0) if warmup is None else warmup
     plant_p, ctrl_p = dict(node_params or {}), dict(node_params or {})
     if command == "effort":
         plant_p["accept"], ctrl_p["feedback_command"] = "effort", False
     if controller_rate:
         ctrl_p["rate"] = float(controller_rate)
+    est_p = {k: v for k, v in (node_params or {}).items() if k == "sched_priority"}
     rig = Rig(out, domain_id, scenario, rate, discretization, duration,
-              plant=plant_p, controller=ctrl_p)
+              plant=plant_p, controller=ctrl_p, sensors=sensors, estimator=est_p)
     rss: dict[str, list] = {}
     error = ""
     t_run = None
@@ -624,12 +737,24 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
                "duration_s": duration, "latched_stops": latched, "lost_because": lost_why}
     err_rt, n_err = theta_error_rms(rig.mcap, warmup) if not mcap_error else (float("nan"), 0)
     try:
-        err_ls = lockstep_theta_error_rms(scenario, rate, discretization, duration, warmup)
+        err_ls = lockstep_theta_error_rms(scenario, rate, discretization, duration, warmup,
+                                          sensors)
+        err_true = lockstep_theta_error_rms(scenario, rate, discretization, duration,
+                                            warmup) if sensors else err_ls
     except Exception as exc:     # a reference that cannot run is reported, not a crash
-        err_ls, error = float("nan"), error or f"lock-step reference: {exc!r}"
+        err_ls = err_true = float("nan")
+        error = error or f"lock-step reference: {exc!r}"
     ratio = err_rt / err_ls if err_ls > 0 else float("nan")
     theta_error = {"rms_rad": err_rt, "samples": n_err, "lockstep_rms_rad": err_ls,
                    "ratio": ratio, "target_ratio": ERROR_RATIO_TARGET}
+    estimator = None
+    if sensors:
+        theta_error["lockstep_true_state_rms_rad"] = err_true
+        try:
+            estimator = {"sensors": sensors, **estimate_error(rig.mcap, warmup)}
+        except Exception as exc:    # a broken recording is a result, not a crash
+            estimator = {"sensors": sensors, "error": repr(exc)}
+        estimator["exit_code"] = codes.get("estimator")
     issue8 = bool(kept and lost == 0 and ratio <= ERROR_RATIO_TARGET)
     keys_c = ("answered", "rejected_states", "superseded_states", "stops", "resumes",
               "fault_stale", "fault_nonfinite", "fault_stamp_backwards", "fault_overspeed",
@@ -651,7 +776,7 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
         "load": {"busy_processes": len(busy), "exit_codes": load_codes},
         "command": command, "controller_rate_hz": controller_rate or rate,
         "exit_codes": codes, "tracebacks": tracebacks, "error": error, "ok": ok,
-        "issue8": issue8,
+        "issue8": issue8, **({"estimator": estimator} if sensors else {}),
     }
 
 
@@ -676,6 +801,10 @@ def main(argv=None) -> int:
     ap.add_argument("--command", choices=("feedback", "effort"), default="feedback",
                     help="feedback: the plant takes the controller's feedback command "
                          "(default); effort: plain effort commands only")
+    ap.add_argument("--sensors", default=None, metavar="NAME|FILE",
+                    help="the plant publishes sensor readings (ideal, realistic or a sensor "
+                         "file) and the estimator node turns them into the states the "
+                         "controller reads, as scripts/run --sensors (docs/estimator.md)")
     ap.add_argument("--json", default=None, help="also write the summary here")
     args = ap.parse_args(argv)
     if not args.duration > 0 or not args.rate > 0:
@@ -683,9 +812,12 @@ def main(argv=None) -> int:
     from flexarm_msgs_cfg.params import ParameterError
     from flexarm_msgs_cfg.scenario import load_scenario
     try:   # the file and the overrides, once, before three nodes start (each would refuse them)
-        load_scenario(args.scenario).with_overrides(duration=args.duration, rate_hz=args.rate,
-                                                    discretization=args.discretization,
-                                                    prefix="--")
+        scen = load_scenario(args.scenario).with_overrides(
+            duration=args.duration, rate_hz=args.rate, discretization=args.discretization,
+            prefix="--")
+        if args.sensors:   # the sensor file and its observability, as scripts/run
+            from ..sim.observer import make_observer
+            make_observer(args.sensors, scen)
     except ParameterError as exc:
         print(f"soak: {exc}", file=sys.stderr)
         return 2
@@ -702,7 +834,7 @@ def main(argv=None) -> int:
                            if args.sched_priority is not None else None,
                            say=lambda m: print(f"soak: {m}", file=sys.stderr, flush=True),
                            load=args.load, controller_rate=args.controller_rate,
-                           command=args.command)
+                           command=args.command, sensors=args.sensors)
     finally:
         lock.release()
     text = json.dumps(summary, indent=1, default=str)
@@ -721,8 +853,15 @@ def verdict(s: dict) -> str:
         else ", no load"
     head = (f"soak: control kept for {c['kept_s']:g} of {c['duration_s']:g} s" if c["kept"]
             else f"soak: control LOST after {c['kept_s']:g} s ({c['lost_because']})")
-    return (f"{head}{load}; theta error RMS {e['rms_rad']:.3g} rad = {e['ratio']:.2f} x "
-            f"lock-step ({e['lockstep_rms_rad']:.3g}; target <= {e['target_ratio']:g}); "
+    est = s.get("estimator")
+    on = ""
+    if est is not None:
+        on = (f"; on estimates ({est['sensors']}): {est.get('rows_with_estimate')} of "
+              f"{est.get('rows')} rows with an estimate" if "rows" in est else
+              f"; on estimates ({est['sensors']}): {est.get('error')}")
+    return (f"{head}{load}{on}; theta error RMS {e['rms_rad']:.3g} rad = {e['ratio']:.2f} x "
+            f"lock-step{' on estimates' if est is not None else ''} "
+            f"({e['lockstep_rms_rad']:.3g}; target <= {e['target_ratio']:g}); "
             f"{s['lost']} messages lost; issue 8 target "
             f"{'MET' if s['issue8'] else 'NOT met'}")
 
