@@ -457,6 +457,33 @@ SENSOR_FIELDS = {
 }
 
 
+class StampedDoublesCodec:
+    """Encode a stamped message of `SENSOR_FIELDS` (a Header, then only float64) from a
+    template: per message only the stamp and the reading are written (the plant node in sensor
+    mode, five readings a sample: building rclpy message objects cost ~100 us each)."""
+
+    def __init__(self, type_name: str, frame_id: str, values):
+        self.index, self.count = SENSOR_FIELDS[type_name]
+        values = [float(v) for v in values]
+        if len(values) != self.count:
+            raise ValueError(f"{type_name}: {self.count} float64 after the header, got "
+                             f"{len(values)}")
+        w = _Writer()
+        w.i32(0)
+        w.u32(0)
+        w.string(frame_id)
+        w.align(8)
+        self._at = len(w.buf) + 8 * self.index
+        w.buf += struct.pack(f"<{self.count}d", *values)
+        self._buf = bytearray(w.buf)
+
+    def encode(self, stamp_ns: int, value: float) -> bytes:
+        sec, nsec = split_stamp(stamp_ns)
+        struct.pack_into("<iI", self._buf, _HDR, sec, nsec)
+        struct.pack_into("<d", self._buf, self._at, value)
+        return bytes(self._buf)
+
+
 def decode_stamped_double(buf, index: int, count: int) -> tuple[int, float]:
     """(header stamp in ns, the ``index``-th of the ``count`` float64 after the header) of a
     serialized stamped message of `SENSOR_FIELDS` (the estimator node, per reading: a sixth of

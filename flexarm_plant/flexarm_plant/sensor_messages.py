@@ -9,18 +9,33 @@
 
 header.stamp = the time the sensor read the arm (the state's stamp); a message is published at
 the first state sample at or after its arrival (stamp + latency). The readings come from the
-ROS-free `sensors.SensorStream`; this module only fills messages.
+ROS-free `sensors.SensorStream`; this module only fills messages, serialized from templates
+(`cdr.JointStateCodec`, `cdr.StampedDoublesCodec`: per message the stamp and the reading; with
+rclpy message objects the five readings of a sample cost ~0.5 ms of the plant's 1 ms tick).
 """
 from __future__ import annotations
 
+from flexarm_msgs_cfg import cdr
 from flexarm_msgs_cfg.sensor_config import SensorConfig, channel_topic
 from flexarm_msgs_cfg.robot import RobotModel
 
 from .sensors import SensorStream
 
+_TYPE_NAMES = {"encoders": "sensor_msgs/msg/JointState",
+               "tip_deflection": "geometry_msgs/msg/PointStamped",
+               "tip_slope": "geometry_msgs/msg/Vector3Stamped",
+               "tip_gyros": "sensor_msgs/msg/Imu"}
 
-def _stamp(msg, stamp_ns: int) -> None:
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+
+def _template(group: str, variance: float) -> list:
+    """The float64 fields after the header of a link sensor's message, the reading's left 0."""
+    if group != "tip_gyros":
+        return [0.0] * 3
+    # orientation (x, y, z, w = 1: the message's default), its covariance [0] = -1 (not
+    # provided), angular velocity, its covariance [8] = the channel's variance, linear
+    # acceleration, its covariance [0] = -1 (not provided)
+    return ([0.0, 0.0, 0.0, 1.0] + [-1.0] + [0.0] * 8 + [0.0] * 3 + [0.0] * 8 + [variance]
+            + [0.0] * 3 + [-1.0] + [0.0] * 8)
 
 
 class SensorPublisher:
@@ -31,40 +46,33 @@ class SensorPublisher:
         from sensor_msgs.msg import Imu, JointState
         self.stream = SensorStream(config, model)
         self.stream.reset(0)
-        self._types = {"encoders": JointState, "tip_deflection": PointStamped,
-                       "tip_slope": Vector3Stamped, "tip_gyros": Imu}
+        types = {"encoders": JointState, "tip_deflection": PointStamped,
+                 "tip_slope": Vector3Stamped, "tip_gyros": Imu}
         self.pubs = {}
-        for c in self.stream.channels:
+        self._codec = {}              # channel index -> (publisher, codec)
+        for k, c in enumerate(self.stream.channels):
             topic = channel_topic(c)
             if topic not in self.pubs:
-                self.pubs[topic] = node.create_publisher(self._types[c.group], topic, qos)
+                self.pubs[topic] = node.create_publisher(types[c.group], topic, qos)
+            if c.group != "encoders":
+                self._codec[k] = (self.pubs[topic], cdr.StampedDoublesCodec(
+                    _TYPE_NAMES[c.group], f"link{c.index + 1}_base",
+                    _template(c.group, c.variance)))
+        enc = [c for c in self.stream.channels if c.group == "encoders"]
+        self._encoders = None
+        if enc:
+            self._encoders = (self.pubs[channel_topic(enc[0])], cdr.JointStateCodec(
+                [f"joint{c.index + 1}" for c in enc], ("position",)))
         self.published = 0
 
     def publish(self, t_ns: int, x) -> None:
         for s in self.stream.due(t_ns, x):
-            chans = [self.stream.channels[k] for k in s.channels]
             if s.group == "encoders":
-                m = self._types["encoders"]()
-                _stamp(m, s.stamp_ns)
-                m.name = [f"joint{c.index + 1}" for c in chans]
-                m.position = [float(v) for v in s.values]
-                self.pubs[channel_topic(chans[0])].publish(m)
+                pub, codec = self._encoders
+                pub.publish(codec.encode(s.stamp_ns, position=s.values))
                 self.published += 1
                 continue
-            for c, v in zip(chans, s.values):
-                m = self._types[s.group]()
-                _stamp(m, s.stamp_ns)
-                m.header.frame_id = f"link{c.index + 1}_base"
-                if s.group == "tip_deflection":
-                    m.point.y = float(v)
-                elif s.group == "tip_slope":
-                    m.vector.z = float(v)
-                else:
-                    m.angular_velocity.z = float(v)
-                    cov = [0.0] * 9
-                    cov[8] = c.variance
-                    m.angular_velocity_covariance = cov
-                    m.orientation_covariance[0] = -1.0
-                    m.linear_acceleration_covariance[0] = -1.0
-                self.pubs[channel_topic(c)].publish(m)
+            for k, v in zip(s.channels.tolist(), s.values.tolist()):
+                pub, codec = self._codec[k]
+                pub.publish(codec.encode(s.stamp_ns, v))
                 self.published += 1

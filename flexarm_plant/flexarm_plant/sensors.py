@@ -46,11 +46,14 @@ class SensorModel:
             if idx.size:
                 ch = self.channels[idx[0]]
                 period = 0 if math.isinf(ch.rate_hz) else ch.period_ns
+                noise = np.array([self.channels[k].noise for k in idx])
+                # the group's rows of C and whether it is noisy, once (the plant node reads
+                # the sensors at every tick)
                 self._groups.append((g, idx, period, ch.latency_ns,
                                      np.array([self.channels[k].offset + self.channels[k].bias
                                                for k in idx]),
-                                     np.array([self.channels[k].noise for k in idx]),
-                                     ch.quantum))
+                                     noise, ch.quantum, np.ascontiguousarray(self.C[idx]),
+                                     bool(noise.any())))
         self.reset(0)
 
     def reset(self, t0_ns: int) -> None:
@@ -61,11 +64,12 @@ class SensorModel:
     def sample(self, t_ns: int, x: np.ndarray) -> list[SensorSample]:
         """The groups due at ``t_ns``, measured on the true state ``x`` (12)."""
         out = []
-        for gi, (g, idx, period, latency, shift, noise, quantum) in enumerate(self._groups):
+        for gi, (g, idx, period, latency, shift, noise, quantum, Cg, noisy) in \
+                enumerate(self._groups):
             if not self._clocks[gi].due(t_ns):
                 continue
-            y = self.C[idx] @ x + shift
-            if noise.any():
+            y = Cg @ x + shift
+            if noisy:
                 y = y + noise * self.rng.standard_normal(idx.size)
             if quantum > 0:
                 y = quantum * np.round(y / quantum)
