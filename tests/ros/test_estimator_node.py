@@ -108,7 +108,10 @@ def test_realtime_on_estimates_has_the_estimate_columns(repo_root, tmp_path, ros
     assert np.abs(data[first, c["theta1_hat"]] - data[first, c["theta1"]]).max() < 1e-2
     if have.mean() <= 0.9 or r.returncode:
         # measured on the shared 2-core machine (load 7-10): the estimator node, descheduled
-        # for 15-90 ms at a time, loses state samples (its reader keeps the newest 10) and
-        # answers only ~15 % of them; see docs/estimator.md, "Through the nodes"
+        # for 15-90 ms at a time, lost state samples (its reader kept the newest 10) and
+        # answered only ~15 % of them. Since it runs SCHED_FIFO and reads every sample, 98.6 %
+        # had an estimate (load 8-13), but the plain-effort loop through it had a command
+        # latency of p50 7 ms and stopped for overspeed at once; see docs/estimator.md,
+        # "Through the nodes"
         pytest.xfail(f"real time: {int(have.sum())} of {len(data)} rows have an estimate; "
                      f"{info['error'] or 'the run ended cleanly'}")
