@@ -98,7 +98,7 @@ def test_realtime_on_estimates_has_the_estimate_columns(repo_root, tmp_path, ros
     assert header == list(CSV_COLUMNS) + list(ESTIMATE_COLUMNS) + [FRESH_COLUMN]
     est = data[:, NC:NC + len(ESTIMATE_COLUMNS)]
     have = np.isfinite(est).all(axis=1)
-    assert len(data) > 1000 and have.any()
+    assert have.any()
     assert not (np.isfinite(est).any(axis=1) & ~have).any(), "a row with part of an estimate"
     rep = info["rows"]["estimates"]
     assert rep["rows_without_estimate"] == int((~have).sum())
@@ -118,3 +118,5 @@ def test_realtime_on_estimates_has_the_estimate_columns(repo_root, tmp_path, ros
         # "Through the nodes"
         pytest.xfail(f"real time: {int(have.sum())} of {len(data)} rows have an estimate; "
                      f"{info['error'] or 'the run ended cleanly'}")
+    # (after the expected failure: a run whose plant stopped early has fewer rows)
+    assert len(data) > 1000
