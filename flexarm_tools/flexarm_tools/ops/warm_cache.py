@@ -52,11 +52,10 @@ def warm() -> float:
         sup.observe(0, x0[:N], x0[N:], 0)
         ctrl.update(0.0, x0[:N], x0[N:])
         ctrl.feedback(0.0, x0[:N], x0[N:])
-        if name == SCENARIOS[0][0]:
-            est = Estimator(sc.controller_model(model), load_sensors("realistic"), rate,
-                            x_lin=sc.x0)
-            est.reset(0, sc.x0)
-            est.update(contract.period_ns(rate), [0.0, 0.0])
+    # the estimator node's EKF (its kernels do not depend on the discretization)
+    est = Estimator(sc.controller_model(model), load_sensors("realistic"), rate, x_lin=sc.x0)
+    est.reset(0, sc.x0)
+    est.update(contract.period_ns(rate), [0.0, 0.0])
     return time.perf_counter() - t0
 
 
