@@ -360,30 +360,28 @@ class Rig:
         self.procs["recorder"] = p
         return p
 
+    def _start_node(self, name: str, pkg: str, exe: str, params: dict, *ros_args: str) -> Proc:
+        f = self._params_file(name, params)
+        p = Proc(name, executable(self.root, pkg, exe)
+                 + ["--ros-args", "--params-file", str(f), *ros_args], self.env, self.out)
+        self.procs[name] = p
+        return p
+
     def start_controller(self, **params) -> Proc:
-        f = self._params_file("controller", {**self.controller_params, **params})
         # with sensors the controller, unchanged, reads the estimator's states
         remap = ["-r", f"{contract.JOINT_STATES}:={contract.ESTIMATE_JOINT_STATES}",
                  "-r", f"{contract.ELASTIC_STATES}:={contract.ESTIMATE_ELASTIC_STATES}"] \
             if self.sensors else []
-        p = Proc("controller", executable(self.root, "flexarm_controller", "controller_node")
-                 + ["--ros-args", "--params-file", str(f), *remap], self.env, self.out)
-        self.procs["controller"] = p
-        return p
+        return self._start_node("controller", "flexarm_controller", "controller_node",
+                                {**self.controller_params, **params}, *remap)
 
     def start_estimator(self, **params) -> Proc:
-        f = self._params_file("estimator", {**self.estimator_params, **params})
-        p = Proc("estimator", executable(self.root, "flexarm_controller", "estimator_node")
-                 + ["--ros-args", "--params-file", str(f)], self.env, self.out)
-        self.procs["estimator"] = p
-        return p
+        return self._start_node("estimator", "flexarm_controller", "estimator_node",
+                                {**self.estimator_params, **params})
 
     def start_plant(self, **params) -> Proc:
-        f = self._params_file("plant", {**self.plant_params, **params})
-        p = Proc("plant", executable(self.root, "flexarm_plant", "plant_node")
-                 + ["--ros-args", "--params-file", str(f)], self.env, self.out)
-        self.procs["plant"] = p
-        return p
+        return self._start_node("plant", "flexarm_plant", "plant_node",
+                                {**self.plant_params, **params})
 
     def wait_recording(self, topics, timeout: float = START_TIMEOUT) -> None:
         """Until the recorder subscribes every topic of ``topics`` (it does once it has seen a
