@@ -14,7 +14,7 @@ run's own (loopback-only DDS). The plant starts only when the controller and the
 its state topics and the recorder reads the controller's topics, and runs ``--duration`` s of
 simulated time (its own parameter ``duration``). Meanwhile the resident memory (RSS) of every
 process is sampled once per second. At the end the controller and the recorder are stopped with
-SIGINT, the recording is read back (rosbags AnyReader) and one JSON summary is printed:
+SIGINT, the recording is read back (`recording.reader`) and one JSON summary is printed:
 
   rss_mb          per node: at the end of the warm-up (10 s, or 1/6 of a shorter run), at the
                   end, the maximum, growth = end - warm-up
@@ -436,14 +436,12 @@ class Rig:
 
 # ---------------------------------------------------------------------------- reading back
 def mcap_counts(path: Path) -> dict:
-    """Messages per topic in a recording (rosbags AnyReader), and the joint_states stamps."""
-    from rosbags.highlevel import AnyReader
-    counts: dict[str, int] = {}
-    with AnyReader([Path(path)]) as reader:
-        for conn in reader.connections:
-            counts[conn.topic] = counts.get(conn.topic, 0) + conn.msgcount
-        total = sum(1 for _ in reader.messages())
-    counts["__iterated__"] = total
+    """Messages per topic in a recording (its statistics record: `reader.topic_counts`) and,
+    under ``__iterated__``, the messages actually read back to the file's end; a file that
+    cannot be read (truncated, damaged) raises `reader.RecordingError`."""
+    from flexarm_tools.recording import reader
+    counts = reader.topic_counts(path)
+    counts["__iterated__"] = sum(1 for _ in reader.messages(path))
     return counts
 
 

@@ -1,11 +1,14 @@
 """The one reader of the project's recordings: MCAP file -> records -> samples paired by stamp.
 
-Every tool that reads a run.mcap goes through here (plot, replay, runlog / scripts/run):
+Every tool that reads a run.mcap goes through here (plot, replay, runlog / scripts/run,
+soak):
 
 * `open_mcap` / `messages`: checks the file before and while reading it and turns every way a
   file can be unusable into one `RecordingError` line naming the file and what is wrong (no such
   file, a directory, empty, not MCAP, truncated or damaged: with the `recover` command that
   repairs it, as ``ros2 bag reindex`` / ``mcap recover`` do for their files);
+* `topic_counts`: messages per topic, as the file's statistics record says (soak and the
+  fault tests compare them with what the nodes say they published);
 * `metadata`, `recorded_scenario`: the MCAP metadata records; the complete scenario of the run
   (record ``flexarm``, key ``scenario_yaml``: `Scenario.to_dict` as YAML), from which plot and
   replay rebuild the model and the controller. A file without it is refused, never replaced by
@@ -122,6 +125,24 @@ def messages(path, topics: Iterable[str] | None = None, log_time_order: bool = T
         raise
     except Exception as exc:  # noqa: BLE001 - CRC, decompression, record errors: one line
         raise _damaged(p, exc) from None
+
+
+def topic_counts(path) -> dict[str, int]:
+    """{topic: messages the file holds} of a checked file, every channel listed (0 for one
+    without messages): the summary's statistics record (per channel, summed per topic), as
+    rosbags reads it; for a file without one, every message counted while read to its end."""
+    p, summary = open_summary(path)
+    counts: dict[str, int] = {}
+    if summary is not None:
+        per_channel = summary.statistics.channel_message_counts \
+            if summary.statistics is not None else None
+        for cid, ch in summary.channels.items():
+            counts[ch.topic] = counts.get(ch.topic, 0) + (per_channel or {}).get(cid, 0)
+        if per_channel is not None:
+            return counts
+    for _schema, channel, _message in messages(p, log_time_order=False):
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
 
 
 def metadata(path) -> dict:
