@@ -23,6 +23,7 @@ from flexarm_controller.controller import Controller
 from flexarm_controller.supervisor import StateSupervisor
 from flexarm_controller.trajectories import trajectory_from_spec
 from flexarm_msgs_cfg import cdr, contract
+from flexarm_msgs_cfg.contract import Reject
 from flexarm_msgs_cfg.node_support import (STOP, NodeShell, RateMeter, run_main,
                                            scenario_from_parameters, set_active_service)
 from flexarm_msgs_cfg.params import ParameterError
@@ -31,7 +32,9 @@ from flexarm_msgs_cfg.robot import N
 MAX_WAIT_NS = 50_000_000
 MAX_LAG_NS = 2_000_000       # a wake-up later than this: this process was stalled (not counted
                              # as time without states)
-REJECT_REASONS = ("malformed", "names", "length", "future")
+# the states rejected, by kind (rejected_<kind> in /diagnostics, in this order)
+REJECT_REASONS = tuple(r.value for r in (Reject.MALFORMED, Reject.NAMES, Reject.LENGTH,
+                                         Reject.FUTURE))
 
 
 class ControllerNode(NodeShell):
@@ -162,8 +165,8 @@ class ControllerNode(NodeShell):
         for level, text in a.log:
             self.log_at(level, text)
         if a.kind == "reject":
-            self.rejected["future"] += 1
-            return self._warn("future", a.message)
+            self.rejected[Reject.FUTURE] += 1
+            return self._warn(Reject.FUTURE, a.message)
         self._state_rate.count += a.from_state
         if a.event:
             self.last_event = a.event

@@ -34,6 +34,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .contract import Reject
+
 ENCAP_CDR_BE = b"\x00\x00"
 ENCAP_CDR_LE = b"\x00\x01"
 _HDR = 4                 # encapsulation header length; CDR alignment is relative to its end
@@ -45,11 +47,11 @@ JOINT_STATE_FIELDS = ("position", "velocity", "effort")
 
 
 class CdrError(ValueError):
-    """A serialized message cannot be used; the message says why. ``reason`` names the kind (the
-    nodes' rejection counters): ``malformed`` here, ``names`` (`NamesError`) and ``length``
-    (`LengthError`) in the subclasses."""
+    """A serialized message cannot be used; the message says why. ``reason`` names the kind (a
+    `contract.Reject`, the nodes' rejection counters): ``malformed`` here, ``names``
+    (`NamesError`) and ``length`` (`LengthError`) in the subclasses."""
 
-    reason = "malformed"
+    reason = Reject.MALFORMED
 
 
 def split_stamp(stamp_ns: int) -> tuple[int, int]:
@@ -311,13 +313,13 @@ class JointStateCodec:
 class NamesError(CdrError):
     """The names of a JointState do not give the expected joints (duplicate, missing, extra)."""
 
-    reason = "names"
+    reason = Reject.NAMES
 
 
 class LengthError(CdrError):
     """A JointState field has not one value per name."""
 
-    reason = "length"
+    reason = Reject.LENGTH
 
 
 def index_by_name(names: Sequence[str], wanted: Sequence[str], exact: bool = False):

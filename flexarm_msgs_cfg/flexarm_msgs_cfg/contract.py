@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass
+from enum import StrEnum
 
 from .robot import COORD_NAMES, JOINT_NAMES, MODE_NAMES
 
@@ -144,6 +145,35 @@ SET_ACTIVE = "~/set_active"      # std_srvs/srv/SetBool service of both nodes
 def period_ns(rate_hz: float) -> int:
     """Sample period in integer ns (the same as flexarm_tools.sim.simulation.period_ns)."""
     return int(round(1e9 / rate_hz))
+
+
+# ---------------------------------------------------------------------------- rejections
+class Reject(StrEnum):
+    """Why a node rejects a message (a driver a command, the controller a state): one kind per
+    rejection counter of /diagnostics (``rejected_<kind>``, ``driver_rejected_<kind>``).
+    Members are their strings, so a counter dict keyed by the strings counts them and a log
+    line prints them as before."""
+
+    NONFINITE = "nonfinite"      # a value is NaN or infinite
+    LENGTH = "length"            # a field or array has the wrong length or shape
+    NAMES = "names"              # the JointState names are not the joints'
+    STALE = "stale"              # older than the newest accepted, too old, never published
+    MALFORMED = "malformed"      # cannot be decoded (or nothing above names it)
+    KIND = "kind"                # a kind of command this driver does not accept
+    STAMP = "stamp"              # a feedback command's stamp is no integer >= 0
+    FUTURE = "future"            # (controller) a state stamped ahead of its clock
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A rejected command: its kind and what was wrong, for the log; ``str``: "kind: detail"
+    (the line the nodes log)."""
+
+    reason: Reject
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.reason}: {self.detail}"
 
 
 # ---------------------------------------------------------------------------- parameters

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .contract import Reject, Rejection
 from .robot import COORD_NAMES, JOINT_NAMES
 
 N_STATE = 2 * len(COORD_NAMES)
@@ -42,23 +43,26 @@ class FeedbackCommand:
         dx = np.asarray(x, float) - self.x0
         return self.tau0 + self.K @ dx + self.tau_t * ((int(t_ns) - int(self.stamp_ns)) * 1e-9)
 
-    def check(self) -> str:
-        """'' if well-formed, else the reason ('length: ...', 'nonfinite: ...'): the arrays'
-        shapes, then their finiteness (a driver rejects the whole command, docs/hardware.md §4;
-        the effort path's order too, `CommandGuard.validate`: names, length, nonfinite)."""
+    def check(self) -> Rejection | None:
+        """None if well-formed, else the `Rejection` (kind ``length``, ``nonfinite`` or
+        ``stamp``): the arrays' shapes, then their finiteness, then the stamp (a driver rejects
+        the whole command, docs/hardware.md §4; the effort path's order too,
+        `CommandGuard.validate`: names, length, nonfinite)."""
         arrays = (("tau0", (len(JOINT_NAMES),)), ("x0", (N_STATE,)),
                   ("K", (len(JOINT_NAMES), N_STATE)), ("tau_t", (len(JOINT_NAMES),)))
         for name, shape in arrays:
             a = getattr(self, name)
             if not isinstance(a, np.ndarray) or a.shape != shape:
                 got = np.shape(a)
-                return f"length: {name} has shape {got}, expected {shape}"
+                return Rejection(Reject.LENGTH, f"{name} has shape {got}, expected {shape}")
         for name, _ in arrays:
             if not math.isfinite(float(getattr(self, name).sum())):   # NaN, inf propagate
-                return f"nonfinite: {name} has a non-finite (or overflowing) value"
+                return Rejection(Reject.NONFINITE,
+                                 f"{name} has a non-finite (or overflowing) value")
         if not isinstance(self.stamp_ns, (int, np.integer)) or self.stamp_ns < 0:
-            return f"stamp: stamp_ns = {self.stamp_ns!r}, expected an integer >= 0"
-        return ""
+            return Rejection(Reject.STAMP,
+                             f"stamp_ns = {self.stamp_ns!r}, expected an integer >= 0")
+        return None
 
     @classmethod
     def from_arrays(cls, stamp_ns, tau0, x0, K, tau_t) -> "FeedbackCommand":

@@ -30,8 +30,11 @@ import numpy as np
 
 from flexarm_msgs_cfg import cdr
 from flexarm_msgs_cfg.cdr import LengthError, NamesError, reorder_by_name
+from flexarm_msgs_cfg.contract import Reject, Rejection
 
-REASONS = ("nonfinite", "length", "names", "stale", "malformed", "kind")
+# the guard's rejection counters, in /diagnostics order (rejected_<kind>)
+REASONS = tuple(r.value for r in (Reject.NONFINITE, Reject.LENGTH, Reject.NAMES,
+                                  Reject.STALE, Reject.MALFORMED, Reject.KIND))
 
 
 @dataclass
@@ -46,6 +49,7 @@ class CommandGuard:
     clamped: int = 0
     timeouts: int = 0
     last_reason: str = ""
+    last_rejection: Rejection | None = None
     _tau: list = field(default_factory=list)
     _stamp_ns: int = -1                  # stamp of the newest accepted command
     _received_ns: int = -1               # when it was accepted (the guard's clock)
@@ -73,10 +77,12 @@ class CommandGuard:
         """Stamp of the newest accepted command (-1: none yet)."""
         return self._stamp_ns
 
-    def reject(self, reason: str, detail: str) -> tuple[bool, str]:
-        """Count a rejection (also for what the node could not decode: ``malformed``)."""
+    def reject(self, reason: Reject, detail: str) -> tuple[bool, str]:
+        """Count a rejection (also for what the node could not decode: ``malformed``);
+        (False, "reason: detail"), kept as `last_rejection` (the kind) and `last_reason`."""
         self.rejected[reason] += 1
-        self.last_reason = f"{reason}: {detail}"
+        self.last_rejection = Rejection(Reject(reason), detail)
+        self.last_reason = str(self.last_rejection)
         return False, self.last_reason
 
     _reject = reject
@@ -96,15 +102,15 @@ class CommandGuard:
             try:      # any order, by name; exactly the joints
                 effort = reorder_by_name(names, effort, self.joint_names, exact=True).tolist()
             except NamesError:
-                return (*self.reject("names", f"got {list(names)}, expected "
-                                               f"{list(self.joint_names)}"), [])
+                return (*self.reject(Reject.NAMES, f"got {list(names)}, expected "
+                                                    f"{list(self.joint_names)}"), [])
             except LengthError:
-                return (*self.reject("length", f"{len(effort)} efforts for {n} joints"), [])
+                return (*self.reject(Reject.LENGTH, f"{len(effort)} efforts for {n} joints"), [])
         if len(effort) != n:
-            return (*self.reject("length", f"{len(effort)} efforts for {n} joints"), [])
+            return (*self.reject(Reject.LENGTH, f"{len(effort)} efforts for {n} joints"), [])
         for i, v in enumerate(effort):
             if not math.isfinite(v):
-                return (*self.reject("nonfinite", f"effort[{i}] = {v!r}"), [])
+                return (*self.reject(Reject.NONFINITE, f"effort[{i}] = {v!r}"), [])
         tau = []
         clamped = False
         for v, lim in zip(effort, self.effort_limit):
@@ -139,20 +145,21 @@ class CommandGuard:
         ``max_age_ns``.)"""
         max_age = self.command_timeout_ns if max_age_ns is None else max_age_ns
         if stamp_ns < self._stamp_ns:
-            return self.reject("stale", f"stamp {stamp_ns} ns older than the last accepted "
-                                        f"{self._stamp_ns} ns")
+            return self.reject(Reject.STALE, f"stamp {stamp_ns} ns older than the last accepted "
+                                             f"{self._stamp_ns} ns")
         if state_stamp_ns is not None and state_stamp_ns - stamp_ns > max_age:
-            return self.reject("stale", f"answers a state {(state_stamp_ns - stamp_ns) / 1e6:.3f} "
-                                        "ms old, beyond command_timeout")
+            return self.reject(Reject.STALE, f"answers a state "
+                                             f"{(state_stamp_ns - stamp_ns) / 1e6:.3f} "
+                                             "ms old, beyond command_timeout")
         if self.track_samples and stamped:
             published = self._samples.get(stamp_ns)
             if published is None:
-                return self.reject("stale", f"stamp {stamp_ns} ns is no state this driver "
-                                            "published recently")
+                return self.reject(Reject.STALE, f"stamp {stamp_ns} ns is no state this driver "
+                                                 "published recently")
             if now_ns - published > max_age:
-                return self.reject("stale", f"answers a state published "
-                                            f"{(now_ns - published) / 1e6:.3f} ms ago, beyond "
-                                            f"{max_age / 1e6:g} ms")
+                return self.reject(Reject.STALE, f"answers a state published "
+                                                 f"{(now_ns - published) / 1e6:.3f} ms ago, beyond "
+                                                 f"{max_age / 1e6:g} ms")
         return True, ""
 
     def accept_stamp(self, stamp_ns: int, now_ns: int) -> None:
@@ -263,7 +270,7 @@ class PlantInput:
             self.ignored += 1
             return False, ""
         if source_ns is not None and source_ns < self.created_ns:
-            self.guard.reject("stale", "published before this plant started")
+            self.guard.reject(Reject.STALE, "published before this plant started")
             return False, ""
         if stamp_ns == self.awaited and self.answer is None:
             self.answer = answer
@@ -279,7 +286,7 @@ class PlantInput:
         Returns (taken, why not)."""
         g = self.guard
         if self.driver.accept == "feedback":
-            return g.reject("kind", "effort commands are not accepted (accept = feedback)")
+            return g.reject(Reject.KIND, "effort commands are not accepted (accept = feedback)")
         if self.lockstep or not self.active:
             ok, why, tau = g.validate(names, effort)
             if not ok:
@@ -298,11 +305,11 @@ class PlantInput:
         """A decoded feedback command (flexarm_msgs_cfg.feedback.FeedbackCommand)."""
         g = self.guard
         if self.driver.accept == "effort":
-            return g.reject("kind", "feedback commands are not accepted (accept = effort)")
-        why = cmd.check()
-        if why:
-            reason, detail = why.split(": ", 1)
-            return g.reject(reason if reason in g.rejected else "malformed", detail)
+            return g.reject(Reject.KIND, "feedback commands are not accepted (accept = effort)")
+        bad = cmd.check()
+        if bad is not None:    # a kind the guard does not count (stamp) is a malformed command
+            return g.reject(bad.reason if bad.reason in g.rejected else Reject.MALFORMED,
+                            bad.detail)
         if self.lockstep:
             return self._lockstep_answer(cmd.stamp_ns, cmd, source_ns)
         if not self.active:

@@ -47,11 +47,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flexarm_msgs_cfg.contract import Reject
 from flexarm_msgs_cfg.feedback import FeedbackCommand
 
 ACCEPT = ("effort", "feedback", "both")
 STATES = ("running", "holding", "ramping", "stopped")
-REJECT_REASONS = ("kind", "length", "nonfinite", "stale", "stamp")
+# the driver's rejection counters, in /diagnostics order (driver_rejected_<kind>)
+REJECT_REASONS = tuple(r.value for r in (Reject.KIND, Reject.LENGTH, Reject.NONFINITE,
+                                         Reject.STALE, Reject.STAMP))
 # defaults a real arm survives (justified in docs/hardware.md, "Soft stop")
 DEFAULT_HOLD_TIMEOUT = 0.25    # s: half the 500 periods of fixed delay the local feedback was shown stable with
 DEFAULT_RAMP_TIME = 0.5        # s: 16 periods of the 32 Hz mode: the links follow the ramp quasi-statically
@@ -162,7 +165,7 @@ class DriverTick:
         return float(self._lim.max() * min(1.0, tick_ns / self.ramp_time_ns))
 
     # ------------------------------------------------------------------------------ input
-    def _reject(self, reason: str, detail: str) -> tuple[bool, str]:
+    def _reject(self, reason: Reject, detail: str) -> tuple[bool, str]:
         self.rejected[reason] += 1
         self.last_reason = f"{reason}: {detail}"
         return False, self.last_reason
@@ -170,8 +173,8 @@ class DriverTick:
     def _buffer(self, p: _Pending) -> tuple[bool, str]:
         if p.stamp_ns < self._newest_stamp or (self._active is not None
                                                 and p.stamp_ns < self._active.stamp_ns):
-            return self._reject("stale", f"stamp {p.stamp_ns} ns older than the newest "
-                                         f"{max(self._newest_stamp, self.active_stamp_ns)} ns")
+            return self._reject(Reject.STALE, f"stamp {p.stamp_ns} ns older than the newest "
+                                              f"{max(self._newest_stamp, self.active_stamp_ns)} ns")
         self._newest_stamp = max(self._newest_stamp, p.stamp_ns)
         key = -1 if self.lockstep else int(p.arrival_ns)
         i = bisect.bisect_right(self._keys, key)
@@ -185,23 +188,22 @@ class DriverTick:
         ``stamp_ns`` = the answered state's stamp (None: unstamped, ordered by arrival).
         Returns (accepted, reason)."""
         if self.accept == "feedback":
-            return self._reject("kind", "effort commands are not accepted (accept = feedback)")
+            return self._reject(Reject.KIND, "effort commands are not accepted (accept = feedback)")
         tau = np.array(tau, dtype=float).ravel()
         if tau.shape != (2,):
-            return self._reject("length", f"{tau.size} efforts for 2 joints")
+            return self._reject(Reject.LENGTH, f"{tau.size} efforts for 2 joints")
         if not np.all(np.isfinite(tau)):
-            return self._reject("nonfinite", f"effort = {tau.tolist()}")
+            return self._reject(Reject.NONFINITE, f"effort = {tau.tolist()}")
         return self._buffer(_Pending(int(arrival_ns), int(arrival_ns if stamp_ns is None
                                                           else stamp_ns), "effort", tau, None))
 
     def offer_feedback(self, cmd: FeedbackCommand, arrival_ns: int) -> tuple[bool, str]:
         """Buffer a feedback command arriving at ``arrival_ns``. Returns (accepted, reason)."""
         if self.accept == "effort":
-            return self._reject("kind", "feedback commands are not accepted (accept = effort)")
-        why = cmd.check()
-        if why:
-            reason, detail = why.split(": ", 1)
-            return self._reject(reason, detail)
+            return self._reject(Reject.KIND, "feedback commands are not accepted (accept = effort)")
+        bad = cmd.check()
+        if bad is not None:
+            return self._reject(bad.reason, bad.detail)
         return self._buffer(_Pending(int(arrival_ns), int(cmd.stamp_ns), "feedback", None, cmd))
 
     def _replaces(self, p: _Pending) -> bool:

@@ -141,7 +141,7 @@ def main(argv=None) -> int:
         except cdr.CdrError:
             counters["rejected_commands"] += 1
             return
-        if c.check() or c.stamp_ns not in published:
+        if c.check() is not None or c.stamp_ns not in published:
             counters["rejected_commands"] += 1
             return
         counters["accepted_commands"] += 1

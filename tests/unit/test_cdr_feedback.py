@@ -141,9 +141,11 @@ def test_the_plant_intake_counts_a_bad_feedback_command_once(change, reason):
 def test_check_judges_every_shape_before_finiteness():
     cmd = _command(np.random.default_rng(2), 7)
     cmd.tau0[0] = np.nan
-    assert cmd.check().startswith("nonfinite: tau0")
+    bad = cmd.check()
+    assert bad.reason is contract.Reject.NONFINITE and str(bad).startswith("nonfinite: tau0")
     cmd.x0 = np.zeros(N_STATE + 1)          # a later array of the wrong length: length first
-    assert cmd.check().startswith("length: x0")
+    bad = cmd.check()
+    assert bad.reason is contract.Reject.LENGTH and str(bad).startswith("length: x0")
 
 
 def test_truncated_and_garbage_never_crash():

@@ -134,7 +134,7 @@ def test_command_carries_the_stamp_and_the_state(model):
                                      rate_hz=1000.0), TRAJ)
     q, q_dot = np.r_[-1.2, 0.1, 0.01, 0, 0, 0], np.r_[0.1, 0, 0, 0, 0, 0]
     cmd, internals, q_d, q_dot_d = FeedbackLaw(ctrl).command(123_000_000, 0.123, q, q_dot)
-    assert cmd.stamp_ns == 123_000_000 and cmd.check() == ""
+    assert cmd.stamp_ns == 123_000_000 and cmd.check() is None
     np.testing.assert_array_equal(cmd.x0, np.r_[q, q_dot])
     assert cmd.torque(cmd.x0, cmd.stamp_ns).tobytes() == cmd.tau0.tobytes()
 
