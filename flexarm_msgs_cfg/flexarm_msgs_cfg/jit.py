@@ -55,9 +55,15 @@ def njit(func):
 FAST_MATH = frozenset({"contract", "reassoc", "arcp", "nsz"})
 
 
-def njit_fast(func):
-    """`njit` with FAST_MATH, for the per-sample kernels of plant and controller."""
-    return numba.njit(cache=True, error_model="numpy", fastmath=set(FAST_MATH))(func)
+def njit_fast(func=None, *, inline: str = "never"):
+    """`njit` with FAST_MATH, for the per-sample kernels of plant and controller.
+
+    ``inline="always"``: numba inlines the function's IR into its compiled callers (a kernel too
+    large for LLVM's own inliner, called in a hot loop); it stays callable on its own."""
+    def wrap(f):
+        return numba.njit(cache=True, error_model="numpy", fastmath=set(FAST_MATH),
+                          inline=inline)(f)
+    return wrap if func is None else wrap(func)
 
 
 def bind(func, *args):

@@ -280,7 +280,9 @@ def plant_work() -> PlantWork:
                      np.empty(2 * N))
 
 
-@njit_fast
+# inlined into plant_step (numba IR): as a call, LLVM keeps it out of line and the RK4 stages
+# pay a call and reload the model's arrays every time
+@njit_fast(inline="always")
 def accel(model, y, tau, q_ddot, work):
     """q'' of Gl. (2.11) at y = [q, q'] under u = [tau, 0] (the compiled twin of the reference).
 
