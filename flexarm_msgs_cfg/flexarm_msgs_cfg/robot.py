@@ -39,31 +39,21 @@ DEFAULT_MAX_SUBSTEP = 1e-3 / 3
 
 
 class KernelModel(NamedTuple):
-    """The model's arrays as the compiled kernels take them (built once per `RobotModel`).
-
-    H(q) = A0 + c2 A1 + s2 sum_k delta_k B_k in full (controller) and packed (plant) form: the 21
-    upper-triangular entries e = (ei[e], ej[e]) of H, H_e = a0[e] + c2 a1[e] + s2 sum_k delta_k
-    Bp[e, k] (H is symmetric and each B_k sparse, so the plant's RK4 evaluates each entry once)."""
+    """The model's arrays as the compiled kernels take them (built once per `RobotModel`):
+    H(q) = A0 + c2 A1 + s2 sum_k delta_k B_k, g(q) and the diagonal stiffness and damping."""
     A0: np.ndarray      # (6, 6)
     A1: np.ndarray      # (6, 6)
     B: np.ndarray       # (4, 6, 6)
     gc: np.ndarray      # (8,) gravity coefficients g11, g14, g31, g41, g32, g42, g51, g61
     K_e: np.ndarray     # (6,) diagonal of blockdiag(0, K)
     D: np.ndarray       # (6,) diagonal of D
-    ei: np.ndarray      # (21,) int64 row of each packed entry
-    ej: np.ndarray      # (21,) int64 column
-    a0: np.ndarray      # (21,)
-    a1: np.ndarray      # (21,)
-    Bp: np.ndarray      # (21, 4)
 
 
 def kernel_model(A0, A1, B, gc, K_e, D) -> KernelModel:
-    """Contiguous copies of the model arrays plus the packed upper triangle of H."""
+    """C-contiguous float64 copies of the model arrays."""
     c = np.ascontiguousarray
-    ei, ej = np.triu_indices(N)
     return KernelModel(c(A0, float), c(A1, float), c(B, float), c(gc, float), c(K_e, float),
-                       c(D, float), ei.astype(np.int64), ej.astype(np.int64), c(A0[ei, ej]),
-                       c(A1[ei, ej]), c(B[:, ei, ej].T))
+                       c(D, float))
 
 
 @dataclass(frozen=True)

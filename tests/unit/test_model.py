@@ -133,16 +133,16 @@ def test_compiled_kernels_match_reference(model):
                                    rtol=1e-10, atol=1e-10)
 
 
-def test_kernel_model_is_built_once_with_the_packed_upper_triangle(model):
-    """The kernel arrays are derived once per model (not per user) and the packed entries are
-    the upper triangle of A0, A1 and B."""
+def test_kernel_model_is_built_once_from_the_model_arrays(model):
+    """The kernel arrays are derived once per model (not per user): C-contiguous float64 copies
+    of the model's arrays."""
     km = model.kernel
     assert model.kernel is km and load_robot().kernel is not km
-    for e, (i, j) in enumerate(zip(km.ei, km.ej)):
-        assert i <= j
-        assert km.a0[e] == model.A0[i, j] and km.a1[e] == model.A1[i, j]
-        np.testing.assert_array_equal(km.Bp[e], model.B[:, i, j])
-    assert len(km.ei) == 21 and all(a.flags.c_contiguous for a in km if hasattr(a, "flags"))
+    for name in km._fields:
+        a = getattr(km, name)
+        np.testing.assert_array_equal(a, getattr(model, name))
+        assert a.dtype == np.float64 and a.flags.c_contiguous
+    assert km.B.shape == (4, 6, 6)
 
 
 def test_one_status_enumeration_and_typed_errors():
