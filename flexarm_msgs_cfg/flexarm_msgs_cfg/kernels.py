@@ -191,7 +191,9 @@ def _gravity_sc(gc, q, s1, c1, s2, c2, out):
     out[5] = g61 * c12
 
 
-@njit_fast
+# the LDL^T parts inlined into their callers (plant's accel, controller, supervisor): with n
+# known there the loops unroll, and the call and its reference counting go
+@njit_fast(inline="always")
 def ldl_factor(A, F, n):
     """A = L D L^T for symmetric A (n x n, lower triangle of the upper-left block read): F holds
     the unit L below its diagonal, 1/D on it and L D above it (transposed). No square roots and
@@ -216,7 +218,7 @@ def ldl_factor(A, F, n):
     return True
 
 
-@njit_fast
+@njit_fast(inline="always")
 def ldl_substitute(F, b, x, n):
     """x = A^-1 b from the factor of `ldl_factor` (its leading n x n block)."""
     for i in range(n):
@@ -233,7 +235,7 @@ def ldl_substitute(F, b, x, n):
         x[i] = a
 
 
-@njit_fast
+@njit_fast(inline="always")
 def ldl_solve(A, b, x, F, n):
     """Solve A x = b for symmetric positive definite A (n x n, lower triangle read).
 
