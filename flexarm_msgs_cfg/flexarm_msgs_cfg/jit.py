@@ -55,14 +55,19 @@ def njit(func):
 FAST_MATH = frozenset({"contract", "reassoc", "arcp", "nsz"})
 
 
-def njit_fast(func=None, *, inline: str = "never"):
+def njit_fast(func=None, *, inline: str = "never", refcount: bool = True):
     """`njit` with FAST_MATH, for the per-sample kernels of plant and controller.
 
     ``inline="always"``: numba inlines the function's IR into its compiled callers (a kernel too
-    large for LLVM's own inliner, called in a hot loop); it stays callable on its own."""
+    large for LLVM's own inliner, called in a hot loop); it stays callable on its own.
+    ``refcount=False``: numba's runtime off for the function (its `_nrt` option): no atomic
+    reference-count updates of the arrays it takes and of the views it makes, which numba cannot
+    prune across loops (10 a RK4 stage of `plant_step`, a fifth of its time). Only for a function
+    that allocates nothing (numba refuses to compile an allocation without its runtime); the
+    caller holds the arrays for the call."""
     def wrap(f):
         return numba.njit(cache=True, error_model="numpy", fastmath=set(FAST_MATH),
-                          inline=inline)(f)
+                          inline=inline, _nrt=refcount)(f)
     return wrap if func is None else wrap(func)
 
 

@@ -334,7 +334,7 @@ def accel(model, y, tau, q_ddot, work):
     return ldl_solve(H, rhs, q_ddot, work.L, N)
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def plant_step(model, x, tau, dt, nsub, out, work):
     """Advance x = [q, q'] by ``dt`` under constant ``tau`` with ``nsub`` RK4 steps into ``out``.
 
