@@ -116,7 +116,7 @@ def controller_work() -> ControllerWork:
                           control_output())
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def controller_step(model, gains, state, t, q, q_dot, traj, out, work):
     """One controller sample, as `Controller.update` and the offline loop run it.
 
@@ -139,7 +139,7 @@ def controller_step(model, gains, state, t, q, q_dot, traj, out, work):
     return st
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def control_step(model, gains, state, t, q, q_dot, traj, out, work):
     """The law: torque (3.23) and delta_d'' from (3.24) or (3.57) into out.tau, out.internals.
 
@@ -250,7 +250,7 @@ def control_step(model, gains, state, t, q, q_dot, traj, out, work):
     return OK
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def _solve_general(A, b, x, work):
     """Solve A x = b (6x6) by Gaussian elimination with partial pivoting; False if singular."""
     for i in range(N):

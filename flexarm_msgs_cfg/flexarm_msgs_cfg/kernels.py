@@ -4,7 +4,8 @@ The same formulas as the numpy reference in `robot.RobotModel` (tests check one 
 other), written as loops over preallocated arrays: H(q), its derivative along a velocity, C(q, q') v
 from the Christoffel symbols, g(q), and a 6x6 LDL^T solve that reports a loss of positive
 definiteness instead of producing NaNs. The per-sample kernels are compiled with
-`jit.FAST_MATH` (fused multiply-add, reassociation; NaN and infinity kept).
+`jit.FAST_MATH` (fused multiply-add, reassociation; NaN and infinity kept), and those that
+allocate nothing without numba's reference counting (`jit.njit_fast(refcount=False)`).
 
 With T[k] = dH/dq_k (T[0] = 0, T[1] = -s2 A1 + c2 sum_k delta_k B_k, T[2+k] = s2 B_k) and
 Hdot(w) = sum_k w_k T[k], the Christoffel form of C gives, for any vector v,
@@ -78,7 +79,7 @@ def raise_for(status: int, error: type, q=None, who: str = "") -> None:
         raise error(f"{who}{status_text(status, q)}; stopping", Status(status), q)
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def mass_matrix(model, q, H, T1):
     """H(q) into ``H`` and dH/dtheta2 into ``T1`` (appendix 6), each of the 21 distinct entries
     evaluated once (constant loop bounds: the compiler unrolls them)."""
@@ -96,7 +97,7 @@ def mass_matrix(model, q, H, T1):
             T1[j, i] = t1
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def h_dot(B, s2, T1, w, out):
     """Hdot(w) = sum_k w_k dH/dq_k into ``out``."""
     for i in range(N):
@@ -107,7 +108,7 @@ def h_dot(B, s2, T1, w, out):
             out[i, j] = acc
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def quad_T(B, s2, T1, v, w, out):
     """out_i = v^T (dH/dq_i) w."""
     out[0] = 0.0
@@ -124,7 +125,7 @@ def quad_T(B, s2, T1, v, w, out):
         out[2 + k] = s2 * a
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def coriolis_times(model, s2, T1, q_dot, v, out, work_m, work_v):
     """C(q, q') v into ``out`` (Christoffel symbols of the first kind)."""
     B = model.B
@@ -143,7 +144,7 @@ def coriolis_times(model, s2, T1, q_dot, v, out, work_m, work_v):
         out[i] += 0.5 * (acc - work_v[i])
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def coriolis_matrix(model, s2, T1, q_dot, C, work_v):
     """The full matrix C(q, q'): C = 1/2 (Hdot(q') + M - M^T) with M[:, j] = T[j] q'."""
     B = model.B
@@ -166,14 +167,14 @@ def coriolis_matrix(model, s2, T1, q_dot, C, work_v):
             C[j, i] -= 0.5 * work_v[i]
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def gravity(model, q, out):
     """g(q) of appendix 6 (the gradient of U_g)."""
     _gravity_sc(model.gc, q, math.sin(q[0]), math.cos(q[0]), math.sin(q[1]), math.cos(q[1]),
                 out)
 
 
-@njit_fast
+@njit_fast(refcount=False)
 def _gravity_sc(gc, q, s1, c1, s2, c2, out):
     """g(q) from the sines and cosines of theta1 and theta2; those of theta1 + theta2 by the
     angle-addition theorem (two library calls fewer per evaluation, the plant makes 12 a
