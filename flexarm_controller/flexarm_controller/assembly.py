@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flexarm_msgs_cfg import cdr, contract
+from flexarm_msgs_cfg.contract import Reject
 from flexarm_msgs_cfg.feedback import FeedbackCommand
 from flexarm_msgs_cfg.robot import COORD_NAMES, JOINT_NAMES, MODE_NAMES, N
 
@@ -207,6 +208,51 @@ class Answer:
     from_state: bool = True      # False: a stop between states (staleness)
 
 
+# the states rejected, by kind (rejected_<kind> in /diagnostics, in this order)
+REJECT_REASONS = tuple(r.value for r in (Reject.MALFORMED, Reject.NAMES, Reject.LENGTH,
+                                         Reject.FUTURE))
+PUBLISHED = ("feedback_command", "effort_command", "effort_controller_commands",
+             "desired_state")
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """The controller node's parameters besides the scenario's (names and units of
+    contract.PARAMETERS, each value validated there by NodeParameters), as the mode uses
+    them: ``predict_periods`` only in real time, no feedback command with a prediction."""
+
+    realtime: bool
+    sched_priority: int
+    stats_file: str
+    preflight: str
+    stale_periods: int
+    resume_samples: int
+    v_max: float               # rad/s (0: the model's)
+    delta_bound: float         # m (0: the model's)
+    predict_periods: int
+    ramp_time: float           # s
+    feedback: bool             # also publish flexarm/feedback_command
+    start_active: bool
+
+    @classmethod
+    def from_parameters(cls, get, realtime: bool) -> "ControllerSettings":
+        """From ``get(name)``, the validated parameter."""
+        predict = get("predict_periods") if realtime else 0
+        return cls(realtime, get("sched_priority"), get("stats_file"), get("preflight"),
+                   get("stale_periods"), get("resume_samples"), get("v_max"),
+                   get("delta_bound"), predict, get("ramp_time"),
+                   bool(get("feedback_command") and not predict), get("start_active"))
+
+    def config_values(self, scenario, mode: str, sup: StateSupervisor) -> dict:
+        """The fixed values of /diagnostics (the run's configuration)."""
+        c = scenario.controller
+        return {"mode": mode, "scenario": scenario.name, "law": c.law,
+                "discretization": c.discretization, "rate_hz": c.rate_hz,
+                "stale_periods": sup.stale_periods, "resume_samples": sup.resume_samples,
+                "v_max": sup.v_max, "delta_bound": sup.delta_bound,
+                "feedback_command": self.feedback, "ramp_time_s": self.ramp_time}
+
+
 class ControlStep:
     """One controller update per sample (see the module docstring)."""
 
@@ -231,6 +277,33 @@ class ControlStep:
         self._next_due = None        # real time: the stamp from which the next answer is due
         self._prev_seen = None
         self._spacing_warned = False
+
+    @classmethod
+    def from_settings(cls, controller: Controller, scenario, model,
+                      s: ControllerSettings) -> "ControlStep":
+        """The step of the controller node: its `StateSupervisor` (real time: every check;
+        lock-step: no staleness, which the plant paces, and a stop resumes at the next valid
+        state, the plant waiting for an answer) and `SampleAssembler`; the controller's kernels
+        compiled / loaded now, then started from Gl. (3.25)."""
+        realtime, feedback = s.realtime, s.feedback
+        period_ns = contract.period_ns(scenario.controller.rate_hz)
+        sup = StateSupervisor(
+            period_ns=period_ns, stale_periods=s.stale_periods, v_max=s.v_max,
+            delta_bound=s.delta_bound or model.delta_bound,
+            resume_samples=s.resume_samples if realtime else 1,
+            stale_resumes_at_once=feedback,
+            # gaps a driver holds through with its default hold_timeout continue the law
+            stale_continue_ns=int(round(contract.default("hold_timeout") * 1e9)),
+            model=controller.model)          # stops before H(q) of the model is lost
+        if not s.start_active:
+            sup.deactivate()
+        x0 = np.asarray(scenario.x0, float)
+        controller.update(0.0, x0[:N], x0[N:])
+        if feedback:
+            controller.feedback(0.0, x0[:N], x0[N:])
+        controller.reset(0.0, t_origin=0.0)
+        return cls(controller, sup, SampleAssembler(not realtime, sup.stale_ns), not realtime,
+                   period_ns, s.predict_periods, feedback, int(round(s.ramp_time * 1e9)))
 
     def sent(self, stamp_ns: int, tau) -> None:
         """The node published ``tau`` for ``stamp_ns`` (a command, a ramp or a stop's zero)."""

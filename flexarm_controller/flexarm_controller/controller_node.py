@@ -16,94 +16,55 @@ import functools
 import sys
 import time
 
-import numpy as np
-
-from flexarm_controller.assembly import AnswerCodec, ControlStep, SampleAssembler, StallClock
+from flexarm_controller.assembly import (PUBLISHED, REJECT_REASONS, AnswerCodec, ControlStep,
+                                         ControllerSettings, StallClock)
 from flexarm_controller.controller import Controller
-from flexarm_controller.supervisor import StateSupervisor
+from flexarm_controller.preflight import node_verdict
 from flexarm_controller.trajectories import trajectory_from_spec
 from flexarm_msgs_cfg import cdr, contract
 from flexarm_msgs_cfg.contract import Reject
 from flexarm_msgs_cfg.node_support import (STOP, NodeShell, RateMeter, run_main,
                                            scenario_from_parameters, set_active_service)
-from flexarm_msgs_cfg.params import ParameterError
-from flexarm_msgs_cfg.robot import N
 
 MAX_WAIT_NS = 50_000_000
 MAX_LAG_NS = 2_000_000       # a wake-up later than this: this process was stalled (not counted
                              # as time without states)
-# the states rejected, by kind (rejected_<kind> in /diagnostics, in this order)
-REJECT_REASONS = tuple(r.value for r in (Reject.MALFORMED, Reject.NAMES, Reject.LENGTH,
-                                         Reject.FUTURE))
 
 
 class ControllerNode(NodeShell):
     def __init__(self, args=None):
         super().__init__(contract.CONTROLLER_NODE, "controller")
-        n, p = self.node, self.params
-        self.scenario, self.mode = sc, mode = scenario_from_parameters(p)
-        realtime = mode == "realtime"
-        self.sched_priority = p.get("sched_priority")
-        self.stats_file = p.get("stats_file")
+        self.scenario, self.mode = sc, mode = scenario_from_parameters(self.params)
+        # ranges: contract.PARAMETERS (NodeParameters); how the mode combines them: the settings
+        self.settings = s = ControllerSettings.from_parameters(self.params.get,
+                                                               mode == "realtime")
         model = sc.plant_model()
         traj = trajectory_from_spec(sc.trajectory)
         self.controller = Controller(sc.controller_model(model), sc.controller, traj)
-        self._preflight(p.get("preflight"))
-        period_ns = contract.period_ns(sc.controller.rate_hz)
-        stale_periods, resume_samples = p.get("stale_periods"), p.get("resume_samples")
-        v_max, delta_bound = p.get("v_max"), p.get("delta_bound")   # ranges: contract.PARAMETERS
-        predict_periods = p.get("predict_periods") if realtime else 0
-        ramp_time = p.get("ramp_time")
-        feedback = p.get("feedback_command") and not predict_periods
-        # the supervisor (real time: every check; lock-step: no staleness, which the plant
-        # paces, and a stop resumes at the next valid state, the plant waiting for an answer)
-        self.supervisor = sup = StateSupervisor(
-            period_ns=period_ns, stale_periods=stale_periods, v_max=v_max,
-            delta_bound=delta_bound or model.delta_bound,
-            resume_samples=resume_samples if realtime else 1,
-            stale_resumes_at_once=bool(feedback),
-            # gaps a driver holds through with its default hold_timeout continue the law
-            stale_continue_ns=int(round(contract.default("hold_timeout") * 1e9)),
-            model=self.controller.model)          # stops before H(q) of the model is lost
-        if not p.get("start_active"):
-            sup.deactivate()
-        # compile / load the kernels now, then start from Gl. (3.25)
-        x0 = np.asarray(sc.x0, float)
-        self.controller.update(0.0, x0[:N], x0[N:])
-        if feedback:
-            self.controller.feedback(0.0, x0[:N], x0[N:])
-        self.controller.reset(0.0, t_origin=0.0)
-        self.assembler = SampleAssembler(not realtime, sup.stale_ns)
-        self.step = ControlStep(self.controller, sup, self.assembler, not realtime, period_ns,
-                                predict_periods, feedback, int(round(ramp_time * 1e9)))
-
+        line = node_verdict(sc, s.preflight)    # the pre-flight check, own model only
+        if line is not None:
+            self.log_at(*line)
+        self.step = ControlStep.from_settings(self.controller, sc, model, s)
+        self.supervisor, self.assembler = self.step.supervisor, self.step.assembler
         self.codec = AnswerCodec()
         rq = contract.qos("reader")
-        self.pubs = {k: self.publisher(k, contract.TOPICS[k].name) for k in (
-            ("feedback_command",) * bool(feedback) + ("effort_command",
-                                                      "effort_controller_commands",
-                                                      "desired_state"))}
+        self.pubs = {k: self.publisher(k, contract.TOPICS[k].name)
+                     for k in PUBLISHED[0 if s.feedback else 1:]}
         self.sub_js = self.loop.subscribe("joint_states", contract.JOINT_STATES, rq,
                                           functools.partial(self._on_state, 0))
         self.sub_es = self.loop.subscribe("elastic_states", contract.ELASTIC_STATES, rq,
                                           functools.partial(self._on_state, 1))
-        self.srv_active = set_active_service(n, self._set_active)
+        self.srv_active = set_active_service(self.node, self._set_active)
         self.last_stamp = None       # last published stamp (cache key)
         self.cache = ()              # the serialized answer to it
         self.resent = self.zero_sent = 0
-        self.published = dict.fromkeys(("feedback_command", "effort_command",
-                                        "effort_controller_commands", "desired_state"), 0)
+        self.published = dict.fromkeys(PUBLISHED, 0)
         self.received = {contract.JOINT_STATES: 0, contract.ELASTIC_STATES: 0}
         self.rejected = dict.fromkeys(REJECT_REASONS, 0)
         self.error = self.last_event = ""
         self._state_rate, self._command_rate = RateMeter(), RateMeter()
         self.clock = StallClock(MAX_LAG_NS)   # the receiver's clock (real time)
-        c = sc.controller
-        self._config = {"mode": mode, "scenario": sc.name, "law": c.law,
-                        "discretization": c.discretization, "rate_hz": c.rate_hz,
-                        "stale_periods": sup.stale_periods, "resume_samples": sup.resume_samples,
-                        "v_max": sup.v_max, "delta_bound": sup.delta_bound,
-                        "feedback_command": bool(feedback), "ramp_time_s": ramp_time}
+        self._config = s.config_values(sc, mode, self.supervisor)
         self._diagnostics(force=True)   # (also imports the message types now)
 
     def _set_active(self, active: bool) -> str:
@@ -206,7 +167,7 @@ class ControllerNode(NodeShell):
                       f"{c.rate_hz:g} Hz, {self.mode}; waiting for states on "
                       f"{self.sub_js.topic_name} and {self.sub_es.topic_name}")
         realtime = self.mode == "realtime"
-        self.prepare_run(realtime, self.sched_priority)
+        self.prepare_run(realtime, self.settings.sched_priority)
         sup, clock = self.supervisor, self.clock
         while not STOP.stopped and not self.error:
             due = sup.deadline_ns() if realtime else None
@@ -225,24 +186,11 @@ class ControllerNode(NodeShell):
             self.log.error(self.error)
             self._diagnostics(force=True)
             code = 1
-        self.finish(list(self.pubs.values()), self.stats_file,
+        self.finish(list(self.pubs.values()), self.settings.stats_file,
                     {"mode": self.mode, "scenario": self.scenario.name, "error": self.error,
                      **self.counters()}, contract.CONTROLLER_NODE)
         return code
 
-
-    def _preflight(self, how: str) -> None:
-        """The pre-flight stability check over the controller's own model (preflight.py)."""
-        if how == "off":
-            return
-        from .preflight import check
-        v = check(self.scenario)
-        if v.stable:
-            self.node.get_logger().info(v.message())
-        elif how == "strict":
-            raise ParameterError(f"parameter preflight = 'strict': {v.message()}")
-        else:
-            self.node.get_logger().warning(v.message())
 
 def main(args=None) -> int:
     return run_main(contract.CONTROLLER_NODE, lambda a: ControllerNode(a).run(), args)

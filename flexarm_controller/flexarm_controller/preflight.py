@@ -28,6 +28,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from flexarm_msgs_cfg.params import ParameterError
+
 CANDIDATE_RATES = (100.0, 200.0, 250.0, 500.0, 1000.0, 2000.0, 2500.0, 4000.0, 5000.0, 8000.0,
                    10000.0, 12500.0, 20000.0, 25000.0, 40000.0, 50000.0, 100000.0)
 POINTS_ALONG = 8
@@ -184,3 +186,17 @@ def check(scenario, delay_periods: int = 0, advise: bool = True, arm=model_arm) 
         v.other_discretization_stable = max(
             p.rho for p in _radii(s, delay_periods, arm)) < 1.0
     return v
+
+
+def node_verdict(scenario, how: str) -> tuple[str, str] | None:
+    """What the controller node does with its parameter ``preflight`` = ``how``: None for
+    "off"; else the `check` of the scenario as (log level, line): "info" if stable, else
+    "warning", or for "strict" `ParameterError` (the node does not start)."""
+    if how == "off":
+        return None
+    v = check(scenario)
+    if v.stable:
+        return "info", v.message()
+    if how == "strict":
+        raise ParameterError(f"parameter preflight = 'strict': {v.message()}")
+    return "warning", v.message()

@@ -14,14 +14,69 @@ arrival times), so a run equals the offline simulator to the bit.
 """
 from __future__ import annotations
 
+import math
 import time
+from dataclasses import dataclass, fields
 
 import numpy as np
 
+from flexarm_msgs_cfg import contract
+from flexarm_msgs_cfg.params import ParameterError
+from flexarm_msgs_cfg.robot import JOINT_NAMES
 from flexarm_plant.command_guard import CommandGuard, PlantInput
 from flexarm_plant.driver import DEFAULT_HOLD_TIMEOUT, DEFAULT_RAMP_TIME, DriverTick
 from flexarm_plant.plant import Plant, PlantError
 from flexarm_plant.tick import Histogram, LatencyTracker, TickClock
+
+COMMAND_TOPICS = (  # (topic key, name, taken with command_input, with accept)
+    ("feedback_command", contract.FEEDBACK_COMMAND, contract.COMMAND_INPUTS, ("feedback", "both")),
+    ("effort_command", contract.EFFORT_COMMAND, ("effort_command", "both"), ("effort", "both")),
+    ("effort_controller_commands", contract.EFFORT_CONTROLLER_COMMANDS,
+     ("effort_controller", "both"), ("effort", "both")))
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """The plant node's parameters besides the scenario's (names and units of
+    contract.PARAMETERS, each value validated there by NodeParameters)."""
+
+    state_timeout: float       # s, lock-step: re-publish the state after this long
+    min_subscribers: int
+    exit_at_end: bool
+    sched_priority: int
+    command_timeout: float     # s
+    effort_limit: tuple        # N m per joint; [] given = (inf, inf): no limit
+    command_input: str
+    accept: str
+    hold_timeout: float        # s
+    ramp_time: float           # s
+    stats_file: str
+    marker_rate: float         # Hz
+    marker_scale: float
+    marker_frame: str
+    max_lag: float             # s
+    start_active: bool
+    sensors: str
+
+    @classmethod
+    def from_parameters(cls, get, realtime: bool) -> "PlantSettings":
+        """From ``get(name)`` (the validated parameter), with the checks that depend on another
+        parameter (`ParameterError`)."""
+        values = {f.name: get(f.name) for f in fields(cls)}
+        values["effort_limit"] = tuple(values["effort_limit"]) or (math.inf,) * 2
+        s = cls(**values)
+        if s.min_subscribers < (0 if realtime else 1):
+            raise ParameterError(f"parameter min_subscribers = {s.min_subscribers!r}: must "
+                                 f"be >= {0 if realtime else 1}")
+        if s.command_input == "effort_controller" and s.accept == "effort" and not realtime:
+            raise ParameterError("parameter command_input = 'effort_controller': lock-step needs "
+                                 "a stamped command (effort_command, both, or accept feedback)")
+        return s
+
+    def command_topics(self) -> list:
+        """(key, topic name) of the command topics this plant subscribes to."""
+        return [(key, topic) for key, topic, inputs, kinds in COMMAND_TOPICS
+                if self.command_input in inputs and self.accept in kinds]
 
 
 class SimulatedDriver:
@@ -55,6 +110,22 @@ class SimulatedDriver:
         self.error = ""
         self.last_stamp = 0               # stamp of the newest sample
         self.spent_ns = {}                # lock-step: wall time per part of a step, summed
+        self.published = self.republished = 0   # joint_states (= elastic_states) messages
+
+    @classmethod
+    def from_scenario(cls, sc, s: PlantSettings, realtime: bool,
+                      clock=time.time_ns) -> "SimulatedDriver":
+        """The driver of scenario ``sc`` (samples t = 0 ... duration at its rate) with the
+        node's settings; the plant's kernels compiled first (one step from x0, discarded);
+        created at ``clock()`` (commands published before are an earlier run's)."""
+        dt_ns = contract.period_ns(sc.controller.rate_hz)
+        nsteps = int(round(sc.duration * 1e9 / dt_ns)) + 1
+        plant = Plant(sc.plant_model(), sc.max_substep)
+        plant.step(np.asarray(sc.x0, float), np.zeros(2), dt_ns * 1e-9)   # compile now
+        return cls(plant, sc.x0, dt_ns, nsteps, JOINT_NAMES, s.effort_limit,
+                   int(round(s.command_timeout * 1e9)), int(s.max_lag * 1e9), realtime,
+                   active=s.start_active, created_ns=clock(), accept=s.accept,
+                   hold_timeout_s=s.hold_timeout, ramp_time_s=s.ramp_time)
 
     def step(self, tau, t_s: float) -> bool:
         """Integrate one period with ``tau``; False (and `error`) where the plant fails."""
@@ -145,6 +216,44 @@ class SimulatedDriver:
                 "latency_from_publish_ms": self.latency.from_publish.summary(),
                 "tick_work_ms": self.work.summary(),
                 "stop_torque_step_max": self.driver.max_stop_step}
+
+    def counters(self) -> dict:
+        """The states published and the command intake's counters (/diagnostics, stats)."""
+        return {"published_states": self.published, "republished_states": self.republished,
+                **self.input.counters(realtime=self.realtime)}
+
+    def final_stats(self, wall_s: float, scenario: str, rate_hz: float) -> dict:
+        """The stats_file of a run that ran (`run_stats`, the counters, completed, error)."""
+        return {**self.run_stats(wall_s), "scenario": scenario, "rate_hz": rate_hz,
+                **self.counters(), "completed": self.k >= self.nsteps, "error": self.error}
+
+    def unrun_stats(self, scenario: str) -> dict:
+        """The stats_file of a run that never started (stopped while waiting for its peers)."""
+        return {"mode": "realtime" if self.realtime else "lockstep", "scenario": scenario,
+                "samples": 0, "completed": False, "error": self.error, **self.counters()}
+
+    def config_values(self, s: PlantSettings, scenario: str, rate_hz: float) -> dict:
+        """The fixed values of /diagnostics (the run's configuration)."""
+        h = self.driver.clock_horizon_ns
+        return {"mode": "realtime" if self.realtime else "lockstep", "scenario": scenario,
+                "rate_hz": rate_hz, "command_input": s.command_input, "accept": s.accept,
+                "command_timeout_s": s.command_timeout,
+                "hold_timeout_s": s.hold_timeout, "ramp_time_s": s.ramp_time,
+                "clock_horizon_s": -1.0 if h is None else h * 1e-9,
+                "effort_hold_timeout_s": self.driver.effort_hold_timeout_ns * 1e-9,
+                "effort_limit": list(s.effort_limit), "samples": self.nsteps}
+
+    def diagnostics(self, config: dict, rates: dict, s: PlantSettings, level=None,
+                    message=None) -> tuple[int, str, dict]:
+        """(level, message, values) of /diagnostics: an error (2), else the intake's status; a
+        ``message`` of at least that ``level`` replaces it. ``config``: `config_values`;
+        ``rates``: the measured state and command rates."""
+        lv, msg = (2, self.error) if self.error else self.input.status(
+            self.realtime and self.k > 0, s.hold_timeout, s.ramp_time)
+        if message is not None and (level or 0) >= lv:
+            lv, msg = max(lv, level or 0), message
+        return lv, msg, {**config, "sample": self.k, "sim_time_s": self.k * self.dt, **rates,
+                         **self.counters(), **self.diagnostic_values()}
 
     def diagnostic_values(self) -> dict:
         if not self.realtime:
