@@ -39,6 +39,35 @@ DOMAIN_MIN, DOMAIN_MAX = 1, 80
 _N_DOMAINS = DOMAIN_MAX - DOMAIN_MIN + 1
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+# The rate (Hz) of the real-time tests' loop (plant, controller, recorder and the test's probe on
+# one machine). 250 Hz: what a shared 2-core machine serves the Python nodes with few late
+# commands (2026-12-16, scripts/run paper-3.1-sine 15 s: 3 % of the ticks without a fresh
+# command at 250 Hz, 19 % at 500 Hz, 99 % at 1 kHz); the sampled law at 250 Hz tracks with one
+# or two periods of delay (offline --delay-periods 1 and 2: theta2 RMS 3.6e-3 / 5.9e-3 rad, the
+# pre-flight check stable). What 1 kHz needs is measured, not asserted: scripts/soak --rate 1000,
+# scripts/bench --only soak. FLEXARM_TEST_RT_RATE=1000 runs the real-time tests at 1 kHz.
+def _rt_rate() -> float:
+    raw = os.environ.get("FLEXARM_TEST_RT_RATE", "250")
+    try:
+        rate = float(raw)
+    except ValueError:
+        rate = float("nan")
+    if not (10.0 <= rate <= 10000.0) or 1e9 % rate:
+        raise pytest.UsageError(f"FLEXARM_TEST_RT_RATE={raw!r}: a rate in 10..10000 Hz whose "
+                                f"period is a whole number of nanoseconds")
+    return rate
+
+
+RT_RATE = _rt_rate()
+RT_PERIOD_NS = int(1e9 // RT_RATE)
+
+
+def rt_samples(seconds: float) -> int:
+    """How many samples of the real-time tests' loop ``seconds`` hold (counts in the real-time
+    tests are written as times, so they mean the same at any RT_RATE)."""
+    return int(round(seconds * RT_RATE))
+
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("NUMBA_CACHE_DIR", str(VENV / "numba_cache"))
 

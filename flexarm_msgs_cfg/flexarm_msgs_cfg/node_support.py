@@ -267,9 +267,17 @@ def write_json(path: str, data: dict, who: str) -> None:
 
 
 # ---------------------------------------------------------------------------- scheduling
+# Fast DDS's asynchronous writer thread ("dds.asyn.*") waits for a writer's mutex by polling it
+# (try_lock, then round again: FlowControllerImpl, ros2/rmw_fastrtps#666). At SCHED_FIFO it
+# never lets the thread holding that mutex run: two such orphaned nodes were found spinning at
+# 200 % CPU each, their main threads blocked, SIGTERM pending for 22 minutes. It stays normal.
+NORMAL_THREADS = ("dds.asyn",)
+
+
 def realtime_scheduling(priority: int) -> str:
     """SCHED_FIFO at ``priority`` (1..99) for every thread of this process (the DDS threads
-    included); returns "" or why it could not be done (then nothing changes)."""
+    included) but those named in ``NORMAL_THREADS``; returns "" or why it could not be done
+    (then nothing changes)."""
     import os
     if not 1 <= priority <= 99:
         return f"sched_priority {priority}: must be 1..99"
@@ -279,11 +287,22 @@ def realtime_scheduling(priority: int) -> str:
         tids = [0]
     param = os.sched_param(priority)
     for tid in tids:
+        if tid and thread_name(tid).startswith(NORMAL_THREADS):
+            continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, param)
         except (OSError, AttributeError) as exc:
             return f"SCHED_FIFO {priority} not permitted: {exc}"
     return ""
+
+
+def thread_name(tid: int) -> str:
+    """The name of thread ``tid`` of this process ("" when it is gone)."""
+    try:
+        with open(f"/proc/self/task/{tid}/comm", encoding="utf-8", errors="replace") as fh:
+            return fh.read().strip()
+    except OSError:
+        return ""
 
 
 def fine_timer_slack(ns: int = 1000) -> None:

@@ -19,13 +19,15 @@ from flexarm_tools.sim.observed_loop import ESTIMATE_COLUMNS, simulate_observed
 from flexarm_tools.sim.observer import make_observer
 from flexarm_tools.sim.simulation import CSV_COLUMNS
 
+from conftest import RT_RATE, rt_samples
+
 pytestmark = pytest.mark.timeout(1800)
 NC = len(CSV_COLUMNS)
 
 
-def _run(repo_root, out, domain, *args):
+def _run(repo_root, out, domain, *args, rate=1000.0):
     return subprocess.run(["bash", str(repo_root / "scripts" / "run"), "--scenario",
-                           "paper-3.2-sine", "--rate", "1000", "--discretization", "sampled",
+                           "paper-3.2-sine", "--rate", repr(rate), "--discretization", "sampled",
                            "--sensors", "realistic", "--out", str(out), "--domain-id",
                            str(domain), *args], capture_output=True, text=True, timeout=1500)
 
@@ -86,7 +88,8 @@ def test_realtime_on_estimates_has_the_estimate_columns(repo_root, tmp_path, ros
     command_fresh last; a row has its sample's whole estimate or NaN in all of them (never a
     neighbour's, never a partial one), and the report counts the rows without one."""
     out = tmp_path / "rt"
-    r = _run(repo_root, out, ros_domain_id, "--mode", "realtime", "--duration", "2")
+    r = _run(repo_root, out, ros_domain_id, "--mode", "realtime", "--duration", "2",
+             rate=RT_RATE)
     info = json.loads((out / "run_info.json").read_text())
     # a run whose estimator stopped, or whose plant stopped (the plain-effort loop on
     # estimates runs away on a loaded machine: docs/estimator.md), is reported as failed (exit
@@ -119,4 +122,4 @@ def test_realtime_on_estimates_has_the_estimate_columns(repo_root, tmp_path, ros
         pytest.xfail(f"real time: {int(have.sum())} of {len(data)} rows have an estimate; "
                      f"{info['error'] or 'the run ended cleanly'}")
     # (after the expected failure: a run whose plant stopped early has fewer rows)
-    assert len(data) > 1000
+    assert len(data) > rt_samples(1.0)

@@ -1,5 +1,6 @@
 """Fault injection into the real nodes (processes from the colcon install space, real time at
-1 kHz with the sampled law, recorded by the recorder node): nothing is mocked.
+RT_RATE, 250 Hz unless FLEXARM_TEST_RT_RATE says otherwise, with the sampled law, recorded by the
+recorder node); counts of samples are written as seconds of the loop (``rt_samples``): nothing is mocked.
 
 * the controller killed (SIGKILL) mid-run: the plant keeps the last (feedback) command for
   hold_timeout, then ramps the torque to zero over ramp_time (no step)
@@ -34,6 +35,8 @@ import pytest
 from flexarm_msgs_cfg import cdr, contract
 from flexarm_tools.ops.soak import Rig, mcap_counts, read_json, run_soak
 from flexarm_tools.ops import lifetime  # children that die with the test process
+
+from conftest import RT_PERIOD_NS, RT_RATE, rt_samples
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -76,6 +79,7 @@ def make_rig(installed, ros_domain_id, tmp_path):
         kw["plant"] = {**SCHED, **kw["plant"]}
         kw["controller"] = {**SCHED, **kw["controller"]}
         kw.setdefault("scenario", SCENARIO)
+        kw.setdefault("rate", RT_RATE)
         r = Rig(tmp_path / f"run{len(rigs)}", ros_domain_id, **kw)
         rigs.append(r)
         return r
@@ -169,8 +173,8 @@ def test_controller_killed_then_restarted(make_rig):
     rig.probe.watch_diagnostics()
     rig.start_all(record=True)
     plant = rig.procs["plant"]
-    # > 1000 answers: each answer is two commands now (the feedback command and the effort)
-    wait_diag(rig, PLANT, lambda lv, m, v: int(v["accepted_commands"]) > 2200,
+    # > 1.1 s of answers: each answer is two commands now (the feedback command and the effort)
+    wait_diag(rig, PLANT, lambda lv, m, v: int(v["accepted_commands"]) > rt_samples(2.2),
               "the plant obeying the controller")
     t_kill = time.time_ns()
     rig.procs["controller"].kill9()
@@ -184,7 +188,7 @@ def test_controller_killed_then_restarted(make_rig):
     t_restart = time.time_ns()
     rig.start_controller()
     wait_diag(rig, PLANT, lambda lv, m, v: int(v["accepted_commands"])
-              > accepted_before + 2000 and v["in_timeout"] == "False",
+              > accepted_before + rt_samples(2.0) and v["in_timeout"] == "False",
               "the plant obeying the new controller")
     rig.probe.spin(3.0)
     t_end = time.time_ns()
@@ -197,7 +201,7 @@ def test_controller_killed_then_restarted(make_rig):
     cmds = [(t, *effort_of(d)) for t, d in msgs[CMD]]
     first = [c for c in cmds if c[0] < t_kill]
     second = [c for c in cmds if c[0] > t_restart]
-    assert len(first) > 1000 and len(second) > 2000
+    assert len(first) > rt_samples(1.0) and len(second) > rt_samples(2.0)
     last_log = max(c[0] for c in first)        # ~ when the plant got the last command
     # the stamp of the first state the new controller answered: the recorder may receive its
     # first commands late (it subscribes a new publisher on discovery, then gets its history),
@@ -205,7 +209,7 @@ def test_controller_killed_then_restarted(make_rig):
     new_log = min(c[1] for c in second)
     states = [effort_of(d) for _, d in msgs[JS]]
     gap = [(s, e) for s, e in states if last_log < s < new_log]
-    assert len(gap) > 1000, "no states recorded while the controller was dead"
+    assert len(gap) > rt_samples(1.0), "no states recorded while the controller was dead"
     stamps = np.array([s for s, _ in gap])
     assert np.diff(stamps).max() < 0.5e9, "the recording has a hole while the controller was dead"
     # zero torque from hold_timeout + ramp_time after the last command on (+ 0.15 s for
@@ -213,7 +217,7 @@ def test_controller_killed_then_restarted(make_rig):
     # recorder (the plant may have had it a little earlier)
     late = [(s, e) for s, e in gap
             if last_log + (HOLD_S + RAMP_S) * 1e9 + 150e6 < s < min(new_log - 100e6, t_restart)]
-    assert len(late) > 1000
+    assert len(late) > rt_samples(1.0)
     bad = [((s - last_log) * 1e-6, e) for s, e in late if not np.array_equal(e, [0.0, 0.0])]
     assert not bad, f"torque while the controller was dead (ms after its last command): {bad[:5]}"
     # before the kill the torque was the controller's (not zero)
@@ -227,8 +231,9 @@ def test_controller_killed_then_restarted(make_rig):
     js = {cdr.decode_joint_state(d).stamp_ns: cdr.decode_joint_state(d).position
           for t, d in msgs[JS]}
     err = np.array([np.abs(js[s] - des[s][:2]).max() for s in sorted(des) if s in js])
-    assert len(err) > 2000
-    assert err[-1000:].max() < 0.1, err[-1000:].max()          # rad; 10 deg sine amplitude
+    assert len(err) > rt_samples(2.0)
+    last_s = err[-rt_samples(1.0):]                               # the last second
+    assert last_s.max() < 0.1, last_s.max()                       # rad; 10 deg sine amplitude
     st = read_json(rig.plant_stats)
     assert st["command_timeouts"] >= 1 and st["error"] == ""
     assert t_end > t_restart
@@ -241,10 +246,12 @@ def test_plant_killed_controller_stops_then_resumes(make_rig):
     cmds = rig.probe.watch("cmd", "effort_command", qos=contract.qos("reader"))
     states = rig.probe.watch("js", "joint_states", qos=contract.qos("reader"))
     rig.start_all(record=True)
-    wait_diag(rig, CTRL, lambda lv, m, v: int(v["answered"]) > 1000, "the controller answering")
+    wait_diag(rig, CTRL, lambda lv, m, v: int(v["answered"]) > rt_samples(1.0),
+              "the controller answering")
     # the probe itself matched and hearing both (discovery is per pair of participants: the
     # nodes talking says nothing about the probe; below it measures the end of both streams)
-    rig.probe.spin_until(lambda: len(states) > 500 and len(cmds) > 500, WAIT,
+    rig.probe.spin_until(lambda: len(states) > rt_samples(0.5) and len(cmds) > rt_samples(0.5),
+                         WAIT,
                          "the probe receiving joint_states and effort_command")
     slipped0 = float(value(rig, CTRL, "slipped_s", 0.0))
     rig.procs["plant"].kill9()
@@ -262,12 +269,12 @@ def test_plant_killed_controller_stops_then_resumes(make_rig):
     # kill are published ones too, at most one per period in between
     last_state = max(t for t, _ in states)
     last_stamp = max(effort_of(d)[0] for _, d in states)
-    missed = max(0, (t_kill - last_stamp) // 1_000_000)       # periods of 1 ms
+    missed = max(0, (t_kill - last_stamp) // RT_PERIOD_NS)    # periods
     tail = [(t, *effort_of(d)) for t, d in cmds if t > last_state]
     zeros = [c for c in tail if np.array_equal(c[2], [0.0, 0.0])]
     assert len(zeros) == 1 and zeros[0] is tail[-1], tail
     assert all(c[1] <= t_kill for c in tail) and len(tail) <= 5 + missed, (tail, missed)
-    stale_s = 50 * 1e-3                       # stale_periods (default 50) x 1 ms
+    stale_s = 50 / RT_RATE                    # stale_periods (default 50) x the period
     # on the controller's running clock: once, right after the kill, its process did not run
     # for ~2.6 s (it stopped 50 ms after it ran again; it counts such gaps as slipped_s)
     stalled = float(value(rig, CTRL, "slipped_s", 0.0)) - slipped0
@@ -281,7 +288,7 @@ def test_plant_killed_controller_stops_then_resumes(make_rig):
               and v["commanding"] == "True" and lv == 0, "the controller resuming")
     n0 = len(cmds)
     rig.probe.spin(2.0)
-    assert len(cmds) > n0 + 500
+    assert len(cmds) > n0 + rt_samples(0.5)
     stop_clean(rig.procs["controller"], signal.SIGTERM)
     stop_clean(rig.procs["plant"], signal.SIGINT)
     stop_clean(rig.procs["recorder"], signal.SIGINT)
@@ -306,8 +313,10 @@ def test_garbage_on_every_input_is_rejected_and_counted(make_rig):
     p.watch_diagnostics()
     live = p.watch("js", "joint_states", qos=contract.qos("reader"))
     rig.start_all(record=True)
-    wait_diag(rig, CTRL, lambda lv, m, v: int(v["answered"]) > 500, "the controller answering")
-    wait_diag(rig, PLANT, lambda lv, m, v: int(v["accepted_commands"]) > 500, "commands")
+    wait_diag(rig, CTRL, lambda lv, m, v: int(v["answered"]) > rt_samples(0.5),
+              "the controller answering")
+    wait_diag(rig, PLANT, lambda lv, m, v: int(v["accepted_commands"]) > rt_samples(0.5),
+              "commands")
     inj = {k: p.publisher(k) for k in ("effort_command", "effort_controller_commands",
                                        "joint_states", "elastic_states")}
     p.spin_until(lambda: all(pub.get_subscription_count() >= 2 for pub in inj.values()),
@@ -426,7 +435,7 @@ def test_garbage_on_every_input_is_rejected_and_counted(make_rig):
         assert rig.procs[name].alive(), rig.procs[name].text()
     n0 = count(rig, CTRL, "answered")
     p.spin(2.0)
-    assert count(rig, CTRL, "answered") > n0 + 500
+    assert count(rig, CTRL, "answered") > n0 + rt_samples(0.5)
     assert len(live) > 0
     # last, a valid command of huge values: clamped to effort_limit and applied. (Even 1 ms of
     # the elbow's 10 N m spins the elbow at ~8 rad/s, H^-1[1, 1] = 800: the controller may well
@@ -470,7 +479,8 @@ def test_latched_faults_and_activation(make_rig):
     cmds = p.watch("cmd", "effort_command", qos=contract.qos("reader"))
     live = p.watch("js", "joint_states", qos=contract.qos("reader"))
     rig.start_all(record=True)
-    wait_diag(rig, CTRL, lambda lv, m, v: int(v["answered"]) > 500, "the controller answering")
+    wait_diag(rig, CTRL, lambda lv, m, v: int(v["answered"]) > rt_samples(0.5),
+              "the controller answering")
     js = p.publisher("joint_states")
     es = p.publisher("elastic_states")
     p.spin_until(lambda: js.get_subscription_count() >= 1 and es.get_subscription_count() >= 1,
@@ -499,7 +509,7 @@ def test_latched_faults_and_activation(make_rig):
                   and v["commanding"] == "True", f"resuming after the {kind} stop")
         n = len(cmds)
         p.spin(1.0)
-        assert len(cmds) > n + 300
+        assert len(cmds) > n + rt_samples(0.3)
     # the controller deactivated: its commands ramped to zero (ramp_time), one zero command,
     # then silence; activated: commands again
     r = p.set_active(CTRL, False)
@@ -510,7 +520,7 @@ def test_latched_faults_and_activation(make_rig):
     assert len(cmds) == n and np.array_equal(effort_of(cmds[-1][1])[1], [0.0, 0.0])
     wait_diag(rig, CTRL, lambda lv, m, v: v["fault"] == "inactive", "the controller inactive")
     assert p.set_active(CTRL, True).success
-    p.spin_until(lambda: len(cmds) > n + 300, WAIT, "commands again")
+    p.spin_until(lambda: len(cmds) > n + rt_samples(0.3), WAIT, "commands again")
     # the plant deactivated: the torque ramped to zero (effort of joint_states), activated:
     # torque again
     assert p.set_active(PLANT, False).success
@@ -551,11 +561,13 @@ def test_driver_variants_are_heard(make_rig, fault):
     rig.start_recorder()
     rig.start_controller()
     rig.wait_readers((JS, ES), CTRL)
-    drv = lifetime.popen([sys.executable, str(FAKE), "--fault", fault, "--duration", "60"],
+    drv = lifetime.popen([sys.executable, str(FAKE), "--fault", fault, "--duration", "60",
+                          "--rate", repr(RT_RATE)],
                            env={**rig.env, "PYTHONPATH": rig.env.get("PYTHONPATH", "")},
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        p.spin_until(lambda: len(cmds) > 500, WAIT, "commands answering the fake driver")
+        p.spin_until(lambda: len(cmds) > rt_samples(0.5), WAIT,
+                     "commands answering the fake driver")
         # the recorder subscribes a topic when it discovers its publisher (with the publisher's
         # QoS, as rosbag2 does): a driver started after it is recorded from then on, from when
         # the driver's writers match the new readers (DDS endpoint discovery: up to seconds;
@@ -563,27 +575,28 @@ def test_driver_variants_are_heard(make_rig, fault):
         p.spin_until(lambda: all(f"recording {t} " in rig.procs["recorder"].text()
                                  for t in (JS, ES)), WAIT, "the recorder subscribing")
         n = len(cmds)
-        p.spin_until(lambda: len(cmds) > n + 8000, WAIT, "more commands")
+        p.spin_until(lambda: len(cmds) > n + rt_samples(8.0), WAIT, "more commands")
         assert drv.poll() is None
     finally:
         drv.terminate()
         out = drv.communicate(timeout=30)[0]
     assert "Traceback" not in out, out
-    wait_diag(rig, CTRL, lambda lv, m, v: int(v["answered"]) > 500, "diagnostics")
+    wait_diag(rig, CTRL, lambda lv, m, v: int(v["answered"]) > rt_samples(0.5), "diagnostics")
     if fault == "empty_elastic_velocity":
-        assert count(rig, CTRL, "delta_rate_estimated") > 500
+        assert count(rig, CTRL, "delta_rate_estimated") > rt_samples(0.5)
     stop_clean(rig.procs["controller"], signal.SIGINT)
     stop_clean(rig.procs["recorder"], signal.SIGINT)
     msgs = read_recording(rig.mcap)
-    assert len(msgs[JS]) > 500 and len(msgs[CMD]) > 500
+    assert len(msgs[JS]) > rt_samples(0.5) and len(msgs[CMD]) > rt_samples(0.5)
     if fault == "none":
         assert "volatile" in rig.procs["recorder"].text()
 
 
 # ---------------------------------------------------------------------------- soak
 def test_soak_60s(installed, ros_domain_id, tmp_path):
-    """60 s at 1 kHz with recording: RSS of each node flat, no message lost in the file."""
-    s = run_soak(tmp_path / "soak", ros_domain_id, duration=60.0, node_params=SCHED)
+    """60 s at RT_RATE with recording: RSS of each node flat, no message lost in the file."""
+    s = run_soak(tmp_path / "soak", ros_domain_id, duration=60.0, rate=RT_RATE,
+                 node_params=SCHED)
     import json
     (tmp_path / "soak.json").write_text(json.dumps(s, indent=1, default=str))
     print(json.dumps(s, indent=1, default=str))

@@ -14,6 +14,8 @@ import yaml
 
 from flexarm_tools.recording.runfiles import read_csv
 
+from conftest import RT_RATE, rt_samples
+
 pytestmark = pytest.mark.timeout(900)
 
 DATA_TOPICS = ("/joint_states", "/flexarm/elastic_states", "/flexarm/effort_command",
@@ -240,7 +242,7 @@ def test_realtime_run_csv_keeps_every_state_sample_and_marks_commands(repo_root,
     from flexarm_tools.recording.reader import pair_by_stamp, records
     out = tmp_path / "rt"
     r = subprocess.run(["bash", str(repo_root / "scripts" / "run"), "--scenario",
-                        "paper-3.1-constant", "--mode", "realtime", "--rate", "1000",
+                        "paper-3.1-constant", "--mode", "realtime", "--rate", repr(RT_RATE),
                         "--discretization", "sampled", "--duration", "2", "--out", str(out),
                         "--domain-id", str(ros_domain_id)],
                        capture_output=True, text=True, timeout=600)
@@ -250,6 +252,6 @@ def test_realtime_run_csv_keeps_every_state_sample_and_marks_commands(repo_root,
     smp = pair_by_stamp(records(out / "run.mcap"))
     states = smp.where("joint_states", "elastic_states")
     answered = smp.where("desired_state", "effort_command")
-    assert len(data) == states.sum() > 1000
+    assert len(data) == states.sum() > rt_samples(1.0)
     assert int(data[:, -1].sum()) == int((states & answered).sum())
     np.testing.assert_array_equal(data[:, 1:3], smp.values["joint_states"]["position"][states])

@@ -2,7 +2,7 @@
 operation (the arm held, the controller killed and started again) that must work every time with
 the transport the nodes use by default.
 
-One plant (real time, 1 kHz, ``min_subscribers: 0``, so it runs without readers) runs through
+One plant (real time at RT_RATE, conftest, ``min_subscribers: 0``, so it runs without readers) runs through
 the whole test; the controller is started, tracks, is killed with SIGKILL (no chance to clean
 up its DDS resources), and started again, 20 times. Every restart must track again: the plant
 accepts the new controller's commands (its /diagnostics counters), its joint_states carry their
@@ -13,7 +13,7 @@ The probe measures without disturbing or being starved: a first start of the con
 the plant fills the install space's numba cache (a cold compile took over 90 s here), its
 readers are best effort with a bounded history and its DDS threads run SCHED_FIFO one below the
 nodes (a reliable probe in the normal-priority test process stalled for good under load), and
-tracking is judged on 500 samples of both streams received after the plant was seen obeying.
+tracking is judged on half a second of samples of both streams received after the plant was seen obeying.
 
 The transports are the ones users get: with LOCALHOST discovery rmw_fastrtps configures shared
 memory + UDPv4 itself (FASTDDS_BUILTIN_TRANSPORTS is ignored then; docs/nodes.md, "Transport").
@@ -29,8 +29,10 @@ import time
 import numpy as np
 import pytest
 
-from flexarm_msgs_cfg import cdr, contract
+from flexarm_msgs_cfg import cdr, contract, node_support
 from flexarm_tools.ops.soak import Rig
+
+from conftest import RT_RATE, rt_samples
 
 pytestmark = pytest.mark.timeout(1800)
 
@@ -38,12 +40,12 @@ RESTARTS = 20
 SCHED = {"sched_priority": 10}          # ignored (a warning) where not permitted
 WAIT = 90.0                              # per restart: start-up and discovery, a loaded machine
 COMPILE_WAIT = 600.0                     # the first start with a cold numba cache
-# the probe's reader history: the newest second at 1 kHz. The test process's Python thread,
+# the probe's reader history: the newest second. The test process's Python thread,
 # starved on the loaded machine, takes fewer samples than the nodes publish (measured: ~25 of
 # 1000 a second); a deeper history made it work through an ever older backlog (a 100 s one
 # had it take 2,189 states stamped in the 90 s after the plant obeyed), a bounded one hands it
 # the newest samples whenever it runs
-PROBE_DEPTH = 1000
+PROBE_DEPTH = rt_samples(1.0)
 PLANT, CTRL = contract.PLANT_NODE, contract.CONTROLLER_NODE
 
 
@@ -129,7 +131,8 @@ def timeline(rig, js, des, t_start) -> str:
 
 def dds_threads_fifo(priority: int, tids=None) -> list:
     """SCHED_FIFO at ``priority`` for the Fast DDS threads of this process (named ``dds.*``:
-    shared-memory and UDP receivers, events), or back to normal scheduling for ``tids`` with
+    shared-memory and UDP receivers, events; not the asynchronous writer, which polls a mutex:
+    node_support.NORMAL_THREADS), or back to normal scheduling for ``tids`` with
     ``priority`` 0; returns the thread ids changed. As the recorder beside real-time nodes
     (launcher.recorder_priority): one below the nodes, so neither the machine's ordinary
     processes nor the nodes' own load starve the probe's reception (the Python thread that
@@ -139,7 +142,8 @@ def dds_threads_fifo(priority: int, tids=None) -> list:
         try:
             with open(f"/proc/self/task/{tid}/comm") as fh:
                 name = fh.read().strip()
-            if tids is None and not name.startswith("dds."):
+            if tids is None and (not name.startswith("dds.")
+                                 or name.startswith(node_support.NORMAL_THREADS)):
                 continue
             os.sched_setscheduler(tid, os.SCHED_FIFO if priority else os.SCHED_OTHER,
                                   os.sched_param(priority))
@@ -191,7 +195,7 @@ class Decoded:
     "fixed yet"))
 def test_controller_restarted_20_times_into_a_running_plant(installed, users_transport,
                                                             ros_domain_id, tmp_path):
-    rig = Rig(tmp_path, ros_domain_id, scenario="paper-3.1-sine", duration=3600.0,
+    rig = Rig(tmp_path, ros_domain_id, scenario="paper-3.1-sine", duration=3600.0, rate=RT_RATE,
               plant={**SCHED, "min_subscribers": 0}, controller=SCHED)
     fifo = []
     try:
@@ -222,7 +226,7 @@ def test_controller_restarted_20_times_into_a_running_plant(installed, users_tra
                 if not plant.alive():
                     raise AssertionError(f"the plant exited:\n{plant.text()[-3000:]}")
                 d = rig.probe.last_diag(PLANT)
-                return (d is not None and int(d[2]["accepted_commands"]) > accepted0 + 1500
+                return (d is not None and int(d[2]["accepted_commands"]) > accepted0 + rt_samples(1.5)
                         and d[2]["in_timeout"] == "False")
             try:
                 took = rig.probe.spin_until(tracking, WAIT, f"restart {i}: the plant obeying")
@@ -233,20 +237,21 @@ def test_controller_restarted_20_times_into_a_running_plant(installed, users_tra
                                      f"log:\n{ctrl.text()[-3000:]}") from None
             # the commands reach the arm: nonzero torque in joint_states, theta follows the
             # new controller's theta_d (its trajectory restarts at its first state), judged on
-            # 500 samples of both streams received after the plant was seen obeying
+            # half a second of samples of both streams received after the plant was seen obeying
             t_obeying = time.time_ns()
             states, desired = Decoded(js, t_obeying), Decoded(des, t_obeying)
             try:
                 rig.probe.spin_until(
-                    lambda: len(states.update().keys() & desired.update().keys()) >= 500,
-                    WAIT, f"restart {i}: the probe receiving 500 samples of joint_states and "
-                          "desired_state")
+                    lambda: len(states.update().keys() & desired.update().keys())
+                    >= rt_samples(0.5),
+                    WAIT, f"restart {i}: the probe receiving {rt_samples(0.5)} samples of "
+                          "joint_states and desired_state")
             except TimeoutError as exc:
                 raise AssertionError(f"{exc}: {len(states.by_stamp)} states, "
                                      f"{len(desired.by_stamp)} desired; "
                                      f"{timeline(rig, js, des, t_start)}; "
                                      f"{snapshot(rig, plant, ctrl)}") from None
-            common = sorted(states.by_stamp.keys() & desired.by_stamp.keys())[-500:]
+            common = sorted(states.by_stamp.keys() & desired.by_stamp.keys())[-rt_samples(0.5):]
             efforts = np.array([states.by_stamp[s].effort for s in common])
             assert np.mean(np.abs(efforts).max(axis=1) > 0) > 0.9, \
                 f"{i}: {snapshot(rig, plant, ctrl)}"

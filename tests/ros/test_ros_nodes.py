@@ -17,6 +17,8 @@ import pytest
 from flexarm_msgs_cfg.scenario import load_scenario
 from flexarm_tools.ops import lifetime  # children that die with the test process
 
+from conftest import RT_RATE, rt_samples
+
 pytestmark = pytest.mark.timeout(900)
 
 START_TIMEOUT = 120.0     # a node is up (imports, numba cache, discovery) well within this
@@ -213,16 +215,17 @@ def test_clean_stop_while_waiting_for_peer(installed, ros_env, tmp_path, procs, 
 
 # ---------------------------------------------------------------------------- real-time
 def test_realtime_tracks(repo_root, ros_domain_id, tmp_path):
-    """2 s at 1 kHz, sampled, wall clock: the arm follows the step.
+    """2 s at RT_RATE (conftest: 250 Hz unless set), sampled, wall clock: the arm follows the step.
 
     Real time depends on the machine: the sampled law at 1 kHz tolerates up to 2 samples of
     command delay (offline: a constant 3-sample delay diverges within ~1 s). If the run stopped
     (H(q) lost, the arm left the model) while the plant measured that a large part of the
-    commands came late, the machine could not serve 1 kHz: skipped with the figures, not failed.
+    commands came late, the machine could not serve the rate: skipped with the figures, not
+    failed.
     """
     out = tmp_path / "rt"
     r = subprocess.run(["bash", str(repo_root / "scripts" / "run"), "--scenario",
-                        "paper-3.1-constant", "--mode", "realtime", "--rate", "1000",
+                        "paper-3.1-constant", "--mode", "realtime", "--rate", repr(RT_RATE),
                         "--discretization", "sampled", "--duration", "2", "--out", str(out),
                         "--domain-id", str(ros_domain_id)],
                        capture_output=True, text=True, timeout=600)
@@ -230,11 +233,11 @@ def test_realtime_tracks(repo_root, ros_domain_id, tmp_path):
     st = info["plant_stats"]
     if r.returncode != 0 and "positive definite" in st.get("error", ""):
         if st.get("missed_fraction", 0) > 0.1 or st.get("rebases", 0) > 20:
-            pytest.skip(f"machine too loaded for 1 kHz real time: missed "
+            pytest.skip(f"machine too loaded for {RT_RATE:g} Hz real time: missed "
                         f"{st.get('missed_fraction')}, rebases {st.get('rebases')}, latency "
                         f"{st.get('latency_ms')}; the arm diverged: {st['error']}")
     assert r.returncode == 0, r.stderr
-    assert st["completed"] and st["periods"] == 2000
+    assert st["completed"] and st["periods"] == rt_samples(2.0)
     log = np.loadtxt(out / "run.csv", delimiter=",", skiprows=1, ndmin=2)
     assert len(log) > 200 and np.all(np.isfinite(log))
     assert np.all(np.diff(log[:, 0]) > 0)

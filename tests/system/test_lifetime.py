@@ -25,6 +25,8 @@ import pytest
 
 from flexarm_tools.ops import lifetime
 
+from conftest import RT_PERIOD_NS, RT_RATE, rt_samples
+
 pytestmark = pytest.mark.timeout(600)
 
 GRACE_S = 2.0            # the issue's bound: no survivor 2 s after the kill
@@ -113,10 +115,11 @@ def test_a_child_whose_parent_is_already_gone_does_not_start(tmp_path):
 
 # ---------------------------------------------------------------------------- scripts/run
 def start_run(repo_root, out: Path, domain: int, *args: str) -> subprocess.Popen:
-    """scripts/run (bash exec's python: the PID is the launcher's), waiting until the plant
-    runs."""
+    """scripts/run (bash exec's python: the PID is the launcher's) at the real-time tests'
+    rate, waiting until the plant runs."""
     p = subprocess.Popen(["bash", str(repo_root / "scripts" / "run"), "--scenario",
-                          "paper-3.2-sine", "--rate", "1000", "--discretization", "sampled",
+                          "paper-3.2-sine", "--rate", repr(RT_RATE), "--discretization",
+                          "sampled",
                           "--domain-id", str(domain), "--out", str(out), *args],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + START_S
@@ -183,12 +186,12 @@ def test_kill_9_of_scripts_run_leaves_nothing_and_a_recoverable_recording(
                         str(mcap), str(fixed)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     stamps = recorded_states(fixed)
-    # 3 s at 1 kHz were running: the states of those seconds, in order, one a period (the
-    # real-time plant stamps its ticks by the wall clock: about 1 ms apart)
-    assert len(stamps) > 1000
+    # 3 s at RT_RATE were running: the states of those seconds, in order, one a period (the
+    # real-time plant stamps its ticks by the wall clock: about a period apart)
+    assert len(stamps) > rt_samples(1.0)
     ns = [s.sec * 10**9 + s.nanosec for s in stamps]
     assert all(b > a for a, b in zip(ns, ns[1:]))
-    assert (ns[-1] - ns[0]) / (len(ns) - 1) == pytest.approx(1e6, rel=0.05)
+    assert (ns[-1] - ns[0]) / (len(ns) - 1) == pytest.approx(RT_PERIOD_NS, rel=0.05)
     # the recorder got SIGTERM (its death signal) and closed the file itself: complete as is
     assert len(recorded_states(mcap)) == len(stamps)
     assert "Traceback" not in (out / "recorder.log").read_text(errors="replace")
