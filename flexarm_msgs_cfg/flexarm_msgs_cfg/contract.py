@@ -473,8 +473,9 @@ PARAMETERS = (
           "~/set_active (std_srvs/SetBool) true"),
     Param("sched_priority", "int", 50, _BOTH,
           "real-time mode: run the node's threads SCHED_FIFO at this priority (1..99), as "
-          "ros2_control's controller manager does; where not permitted a warning and normal "
-          "scheduling; 0 = normal scheduling", min=0, max=99),
+          "ros2_control's controller manager does, but Fast DDS's asynchronous writer thread "
+          "(it polls a mutex); where not permitted a warning and normal scheduling; 0 = "
+          "normal scheduling", min=0, max=99),
     Param("stats_file", "string", "", _BOTH,
           "write the run's statistics (plant: timing, latency, missed periods, counters; "
           "controller: counters, faults) as JSON here at the end; empty = none"),
