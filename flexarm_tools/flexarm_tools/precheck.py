@@ -56,7 +56,10 @@ def _jit_stand_in():
 
     m = types.ModuleType("flexarm_msgs_cfg.jit", "stand-in of flexarm_msgs_cfg.jit for the "
                          "first-use check (flexarm_tools.precheck): numba is not installed yet")
-    m.njit, m.bind = njit, bind
+    # every decorator of the real module (tests/unit/test_precheck.py compares the two): one
+    # missing makes every compiled module's import fail, and the check judge nothing
+    m.njit = m.njit_fast = njit
+    m.bind = bind
     return m
 
 

@@ -241,4 +241,5 @@ def test_ctrl_c_of_scripts_run_stops_every_node_cleanly(repo_root, tmp_path, ros
     assert info["exit_codes"] == {"plant": 0, "controller": 0, "recorder": 0}, info
     for name in ("plant", "controller", "recorder"):
         assert "Traceback" not in (out / f"{name}.log").read_text(errors="replace"), name
-    assert len(recorded_states(out / "run.mcap")) > 1000          # complete without recover
+    # complete without recover: more than the first of the two seconds it ran
+    assert len(recorded_states(out / "run.mcap")) > rt_samples(1.0)

@@ -67,6 +67,34 @@ def test_the_jit_stand_in_refuses_to_run_compiled_code(tmp_path):
     assert jit.bind(kernel, 1.0) is kernel
 
 
+def test_the_jit_stand_in_has_every_name_of_the_real_module():
+    """A decorator missing from the stand-in (njit_fast once was) makes every compiled module's
+    import fail in check mode: first use then ran the whole setup before refusing bad input."""
+    import inspect
+    from flexarm_msgs_cfg import jit as real
+    public = {n for n, f in vars(real).items()
+              if inspect.isfunction(f) and f.__module__ == real.__name__ and not n.startswith("_")}
+    assert public and public <= set(vars(precheck._jit_stand_in()))
+
+
+@pytest.mark.parametrize("module", ["flexarm_tools.sim.cli_simulate", "flexarm_tools.sim.sweep",
+                                    "flexarm_tools.ops.launcher"])
+def test_the_commands_import_with_the_stand_in(module):
+    """Each command's module imports in check mode without numba: its checks can run."""
+    import importlib
+    import sys
+    saved = dict(sys.modules)
+    try:
+        for name in [n for n in sys.modules if n.startswith(("flexarm_", "numba"))]:
+            del sys.modules[name]
+        sys.modules["flexarm_msgs_cfg.jit"] = precheck._jit_stand_in()
+        sys.modules["numba"] = None                          # import numba: ImportError
+        importlib.import_module(module)
+    finally:                    # the modules imported with the stand-in go, the real ones back
+        sys.modules.clear()
+        sys.modules.update(saved)
+
+
 def test_checkpoint_is_a_no_op_outside_check_mode():
     precheck.checkpoint()                     # a real run goes on
 
