@@ -58,8 +58,10 @@ def _jit_stand_in():
                          "first-use check (flexarm_tools.precheck): numba is not installed yet")
     # every decorator of the real module (tests/unit/test_precheck.py compares the two): one
     # missing makes every compiled module's import fail, and the check judge nothing
-    m.njit = m.njit_fast = njit
-    m.bind = bind
+    def njit_fast(func=None, **options):        # @njit_fast and @njit_fast(refcount=False)
+        return njit if func is None else njit(func)
+
+    m.njit, m.njit_fast, m.bind = njit, njit_fast, bind
     return m
 
 

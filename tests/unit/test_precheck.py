@@ -65,6 +65,11 @@ def test_the_jit_stand_in_refuses_to_run_compiled_code(tmp_path):
     with pytest.raises(precheck.NotJudged, match="kernel needs numba"):
         kernel(1)
     assert jit.bind(kernel, 1.0) is kernel
+    for decorate in (jit.njit_fast, jit.njit_fast(refcount=False, inline="always")):
+        fast = decorate(kernel.py_func)
+        assert fast.py_func(2) == 3
+        with pytest.raises(precheck.NotJudged, match="kernel needs numba"):
+            fast(1)
 
 
 def test_the_jit_stand_in_has_every_name_of_the_real_module():
