@@ -67,6 +67,20 @@ def test_one_period_of_delay_applies_each_answer_from_the_next_tick():
     np.testing.assert_array_equal(got[:, 19:21], np.array(taus)[:len(got)])
 
 
+def test_a_large_initial_error_is_a_start_not_a_runaway():
+    """paper-3.1-constant starts 45 deg (0.785 rad) from theta_d, beyond the runaway bound of
+    0.5 rad: the delayed loop runs and converges as the undelayed one does (offline at 250 and
+    1000 Hz: 0.14 of the initial error at 2 s), it is not stopped at t = 0."""
+    s = load_scenario("paper-3.1-constant").with_overrides(rate_hz=250.0, duration=2.0,
+                                                           discretization="sampled")
+    res = run_command_path(s, CommandPath(latency=LatencyModel(1)))
+    assert res.error == "", res.error
+    err = np.abs(res.log[:, 1:3] - res.log[:, 13:15]).max(axis=1)
+    assert err[0] == pytest.approx(math.pi / 4)
+    assert err[-1] < 0.2 * err[0]
+    assert err.max() <= err[0] + 1e-12                       # no overshoot past the start
+
+
 @pytest.mark.parametrize("name,latency", [
     ("none", LatencyModel()), ("late", LATE), ("5", LatencyModel(5)),
     ("20", LatencyModel(20)), ("50", LatencyModel(50))])

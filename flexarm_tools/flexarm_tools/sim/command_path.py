@@ -66,7 +66,8 @@ class CommandPath:
     clock_horizon: float | None = DEFAULT_CLOCK_HORIZON   # s (DriverTick; None: none)
     follow: bool = True        # tau_t follows the controller's delta_d (FeedbackLaw)
     k_at_tick: bool = False    # K, tau_t from the sampled law at the driver's period (tried: no gain)
-    runaway_theta_error: float = 0.5       # rad: |theta - theta_d| beyond this ends the run
+    runaway_theta_error: float = 0.5       # rad: |theta - theta_d| beyond the initial error
+                                           # plus this ends the run
     runaway_speed: float = 10.0            # |q'| beyond this ends the run (the supervisor's v_max)
 
     def __post_init__(self):
@@ -144,6 +145,9 @@ def run_command_path(scenario: Scenario, path: CommandPath, observer=None, drive
     q_dot_d = np.zeros(N)
     flight: list = []          # predict: (tick it acts from, tau) of the answers in flight
     samples, error, ran_away, r = 0, "", False, 0
+    # counted from the initial error: a step of the desired angle larger than the bound (the
+    # report's paper-3.1-constant starts 45 deg off) is a start, not a runaway
+    theta_err_max = np.abs(x[:2] - ctrl.desired(0.0)[:2]).max() + path.runaway_theta_error
     t_wall = time.perf_counter()
     for k in range(nsteps):
         t_ns = k * dp
@@ -200,7 +204,7 @@ def run_command_path(scenario: Scenario, path: CommandPath, observer=None, drive
             if progress and r % max(1, len(log) // 20) == 0:
                 print(f"\r  {100 * k / nsteps:5.1f} %", end="", file=sys.stderr, flush=True)
         th_err = np.abs(x[:2] - ctrl.desired(t)[:2]).max()
-        if th_err > path.runaway_theta_error or np.abs(x[N:]).max() > path.runaway_speed:
+        if th_err > theta_err_max or np.abs(x[N:]).max() > path.runaway_speed:
             ran_away = True
             error = (f"ran away at t = {t:.6f} s: |theta - theta_d| = {th_err:.3g} rad, "
                      f"max |q'| = {np.abs(x[N:]).max():.3g}")
