@@ -1,6 +1,7 @@
 """Fault injection into the real nodes (processes from the colcon install space, real time at
 RT_RATE, 250 Hz unless FLEXARM_TEST_RT_RATE says otherwise, with the sampled law, recorded by the
-recorder node); counts of samples are written as seconds of the loop (``rt_samples``): nothing is mocked.
+recorder node): nothing is mocked. Counts of samples are written as seconds of the loop
+(``rt_samples``).
 
 * the controller killed (SIGKILL) mid-run: the plant keeps the last (feedback) command for
   hold_timeout, then ramps the torque to zero over ramp_time (no step)
