@@ -96,7 +96,8 @@ def test_the_commands_import_with_the_stand_in(module):
         sys.modules["numba"] = None                          # import numba: ImportError
         importlib.import_module(module)
     finally:                    # the modules imported with the stand-in go, the real ones back
-        sys.modules.clear()
+        for name in set(sys.modules) - set(saved):
+            del sys.modules[name]
         sys.modules.update(saved)
 
 
