@@ -140,8 +140,7 @@ def dds_threads_fifo(priority: int, tids=None) -> list:
     changed = []
     for tid in tids if tids is not None else [int(t) for t in os.listdir("/proc/self/task")]:
         try:
-            with open(f"/proc/self/task/{tid}/comm") as fh:
-                name = fh.read().strip()
+            name = node_support.thread_name(tid)
             if tids is None and (not name.startswith("dds.")
                                  or name.startswith(node_support.NORMAL_THREADS)):
                 continue
