@@ -459,7 +459,7 @@ def test_recorder_publish_time_from_cdr():
     """The stamp is read from the raw CDR of stamped types only; 0 (lock-step t_0) is kept."""
     import struct
     from rcl_interfaces.msg import Log
-    from flexarm_tools.recording.recorder_node import has_leading_stamp, message_class, stamp_ns
+    from flexarm_tools.recording.recorded_topics import has_leading_stamp, message_class, stamp_ns
     assert message_class("sensor_msgs/msg/JointState") is JointState
     assert all(has_leading_stamp(t) for t in (JointState, DiagnosticArray, Clock, Log))
     assert not any(has_leading_stamp(t) for t in (Float64MultiArray, MarkerArray))
@@ -639,6 +639,36 @@ def test_recorder_started_late_gets_transient_local_history(tmp_path, sub_env):
     assert "/joint_states: 500" in out
     _, messages = rosbags_read(path)
     assert [m.position[0] for _, m in messages["/joint_states"]] == [float(i) for i in range(500)]
+
+
+def test_recorder_on_a_full_disk_says_one_line_and_exits_2(tmp_path, sub_env):
+    """A recording onto a full disk (/dev/full: every write ENOSPC) stops at its first chunk
+    with one line naming the file and the error, exit code 2, no traceback."""
+    log = tmp_path / "full.log"
+    recorder = start_recorder(tmp_path / "full.mcap", sub_env, "-o", "/dev/full",
+                              "--chunk-interval", "0.2")
+    try:
+        run_publisher(sub_env, 500, rate=1000)
+        recorder.communicate(timeout=60)
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+    text = log.read_text()
+    ours = [ln for ln in text.splitlines() if ln.startswith("flexarm_recorder:")]
+    assert recorder.returncode == 2, text
+    assert "Traceback" not in text and len(ours) == 1, text
+    assert ours[0].startswith("flexarm_recorder: cannot write /dev/full (No space left on "
+                              "device): recording stopped"), ours
+
+
+def test_recorder_bad_topic_parameter_is_one_line_exit_2(tmp_path, sub_env):
+    recorder = start_recorder(tmp_path / "bad.mcap", sub_env, "-o", str(tmp_path / "bad.mcap"),
+                              "--ros-args", "-p", "topics:=['joint_states']")
+    recorder.communicate(timeout=60)
+    text = (tmp_path / "bad.log").read_text()
+    assert recorder.returncode == 2 and text == (
+        "flexarm_recorder: topics: topic 'joint_states' is not of the form "
+        "name:pkg/msg/Type\n"), text
 
 
 def test_recorder_kill9_then_recover(tmp_path, sub_env):

@@ -468,7 +468,7 @@ def reported_lost(path: Path) -> dict:
     """{topic: messages the recorder's middleware reported lost} (its metadata record; {} for
     a recording without one)."""
     from flexarm_tools.recording.reader import metadata
-    from flexarm_tools.recording.recorder_node import LOST_METADATA_NAME
+    from flexarm_tools.recording.recorder import LOST_METADATA_NAME
     rec = metadata(path).get(LOST_METADATA_NAME, {})
     return {k.partition(":")[2]: int(v) for k, v in rec.items() if k.startswith("lost:")}
 
