@@ -24,7 +24,7 @@ JS, ARRAY = "sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray"
 TOPICS = (("/joint_states", JS), ("/effort_controller/commands", ARRAY))
 
 
-def joint_state(i: int, stamp_ns: int) -> bytes:
+def joint_state_cdr(i: int, stamp_ns: int) -> bytes:
     from sensor_msgs.msg import JointState
     m = JointState()
     m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp_ns, 10**9)
@@ -32,17 +32,17 @@ def joint_state(i: int, stamp_ns: int) -> bytes:
     return mcap_io.serialize(m)
 
 
-def array(i: int) -> bytes:
+def array_cdr(i: int) -> bytes:
     from std_msgs.msg import Float64MultiArray
     return mcap_io.serialize(Float64MultiArray(data=[float(i)]))
 
 
-def recording(path, now_ns=lambda: 0, **kw) -> tuple[Recording, dict]:
+def subscribed_recording(path, now_ns=lambda: 0, **kw) -> tuple[Recording, dict]:
     """A Recording of TOPICS subscribed (the callbacks by topic)."""
     rec = Recording(str(path), [t for t, _ in TOPICS], now_ns=now_ns, **kw)
     for topic, type_name in TOPICS:
         rec.add_topic(topic, type_name, None)
-    return rec, {"js": rec.receiver(TOPICS[0][0], True), "arr": rec.receiver(TOPICS[1][0], False)}
+    return rec, {"states": rec.receiver(TOPICS[0][0], True), "arrays": rec.receiver(TOPICS[1][0], False)}
 
 
 def file_messages(path) -> list[tuple[str, int, int]]:
@@ -99,7 +99,7 @@ def test_discovery_is_due_once_a_period_and_never_when_nothing_is_awaited():
     plan = TopicPlan([("/a", JS)], period_s=0.01)
     assert [plan.due(t) for t in (5.0, 5.005, 5.0099, 5.01, 5.011)] == [
         True, False, False, True, False]
-    plan.discover(lambda _t: [publisher(JS)])
+    plan.discover(lambda _topic: [publisher(JS)])
     assert not plan.due(100.0)
 
 
@@ -110,15 +110,15 @@ def test_a_batch_writes_what_came_before_it_began_in_log_time_order(tmp_path):
     (the middleware's race) is written as the last one and counted; publish time is the CDR's
     stamp where the type has one, else the log time; no received_timestamp: the clock."""
     path = tmp_path / "run.mcap"
-    rec, on = recording(path, now_ns=lambda: 8)
+    rec, on = subscribed_recording(path, now_ns=lambda: 8)
     for i, t in enumerate((5, 6, 7)):
-        on["js"](joint_state(i, 1000 + i), {"received_timestamp": t})
+        on["states"](joint_state_cdr(i, 1000 + i), {"received_timestamp": t})
     for i, t in enumerate((1, 2, 3, 9)):
-        on["arr"](array(i), {"received_timestamp": t})
+        on["arrays"](array_cdr(i), {"received_timestamp": t})
     rec.write_received(7)
     assert rec.writer.counts == {"/joint_states": 3, "/effort_controller/commands": 3}
-    on["js"](joint_state(3, 1003), {"received_timestamp": 4})     # received before 7
-    on["js"](joint_state(4, 1004), {})                             # no timestamp: now = 8
+    on["states"](joint_state_cdr(3, 1003), {"received_timestamp": 4})     # received before 7
+    on["states"](joint_state_cdr(4, 1004), {})                             # no timestamp: now = 8
     rec.write_received(10)
     assert rec.clamped_log_times == 1
     lines = rec.finish()
@@ -135,8 +135,8 @@ def test_a_batch_writes_what_came_before_it_began_in_log_time_order(tmp_path):
 def test_lost_messages_are_said_counted_and_recorded_in_the_metadata(tmp_path):
     from mcap.reader import make_reader
     path = tmp_path / "run.mcap"
-    rec, on = recording(path, metadata={"scenario_yaml": "x"})
-    on["js"](joint_state(0, 1), {"received_timestamp": 1})
+    rec, on = subscribed_recording(path, metadata={"scenario_yaml": "x"})
+    on["states"](joint_state_cdr(0, 1), {"received_timestamp": 1})
     js, arr = TOPICS[0][0], TOPICS[1][0]
     assert rec.count_lost(js, 0) == ""
     assert rec.count_lost(js, 3) == (f"{js}: 3 messages lost in the middleware (DDS sample "
@@ -152,14 +152,14 @@ def test_lost_messages_are_said_counted_and_recorded_in_the_metadata(tmp_path):
 
 def test_a_complete_recording_without_losses_keeps_rosbag2s_metadata_only(tmp_path):
     from mcap.reader import make_reader
-    rec, _ = recording(tmp_path / "run.mcap")
+    rec, _ = subscribed_recording(tmp_path / "run.mcap")
     rec.finish()
     with open(tmp_path / "run.mcap", "rb") as fh:
         assert [m.name for m in make_reader(fh).iter_metadata()] == ["rosbag2"]
 
 
 def test_lost_counts_are_taken_once_a_period(tmp_path):
-    rec, _ = recording(tmp_path / "run.mcap")
+    rec, _ = subscribed_recording(tmp_path / "run.mcap")
     assert [rec.lost_due(t) for t in (3.0, 3.4, 3.5, 3.6, 4.0)] == [True, False, True, False,
                                                                     True]
     rec.finish()
@@ -170,9 +170,9 @@ def test_a_batch_finishes_a_chunk_older_than_the_interval_so_kill_9_keeps_it(tmp
     further message: a copy of the file as kill -9 leaves it recovers every message."""
     import time
     path = tmp_path / "run.mcap"
-    rec, on = recording(path, chunk_interval=0.05)
+    rec, on = subscribed_recording(path, chunk_interval=0.05)
     for i in range(20):
-        on["js"](joint_state(i, i), {"received_timestamp": 1 + i})
+        on["states"](joint_state_cdr(i, i), {"received_timestamp": 1 + i})
     rec.write_received(None)
     shutil.copy(path, tmp_path / "early.mcap")
     time.sleep(0.06)
@@ -213,7 +213,7 @@ def full_disk(monkeypatch, room: int):
 def record_one_by_one(rec, on, n: int, sizes=None) -> None:
     """Messages 0..n-1 on /joint_states, a batch each (chunk_size 1: each its own chunk)."""
     for i in range(n):
-        on["js"](joint_state(i, i), {"received_timestamp": 1 + i})
+        on["states"](joint_state_cdr(i, i), {"received_timestamp": 1 + i})
         rec.write_received(None)
         if sizes is not None:
             sizes.append(os.path.getsize(rec.output))
@@ -226,13 +226,13 @@ def test_a_full_disk_stops_the_recording_with_one_line_and_keeps_every_finished_
     naming the file, the error and how to complete it; nothing more is written; every message
     whose chunk was handed over before is in the recovered file, in order."""
     k, sizes = 7, []                          # k messages' chunks fit on the disk
-    rec, on = recording(tmp_path / "probe.mcap", chunk_size=1)
+    rec, on = subscribed_recording(tmp_path / "probe.mcap", chunk_size=1)
     record_one_by_one(rec, on, k + 1, sizes)  # the same bytes on a disk with room
     rec.finish()
     room = sizes[k - 1] + ((sizes[k] - sizes[k - 1]) // 2 if when == "recording" else 10)
     path = tmp_path / "run.mcap"
     full_disk(monkeypatch, room)
-    rec, on = recording(path, chunk_size=1)
+    rec, on = subscribed_recording(path, chunk_size=1)
     monkeypatch.undo()
     record_one_by_one(rec, on, k)
     with pytest.raises(RecordingStopped) as exc:
@@ -243,7 +243,7 @@ def test_a_full_disk_stops_the_recording_with_one_line_and_keeps_every_finished_
     assert line == rec.failure and "\n" not in line
     assert line.startswith(f"{NAME}: cannot write {path} (No space left on device)")
     assert f"mcap_io recover {path} DST" in line
-    on["js"](joint_state(99, 99), {"received_timestamp": 99})
+    on["states"](joint_state_cdr(99, 99), {"received_timestamp": 99})
     with pytest.raises(RecordingStopped):
         rec.write_received(None)              # nothing is written after the failure
     assert rec.finish() == []                 # and closing says nothing more

@@ -84,8 +84,8 @@ def has_leading_stamp(msg_class) -> bool:
 
     (Of rosidl's field types only a ``NamespacedType`` has ``namespaced_name``.)
     """
-    slot_types = msg_class.SLOT_TYPES
-    namespaced_name = getattr(slot_types[0], 'namespaced_name', None) if slot_types else None
+    fields = msg_class.SLOT_TYPES
+    namespaced_name = getattr(fields[0], 'namespaced_name', None) if fields else None
     return namespaced_name is not None and tuple(namespaced_name()) in _STAMPED_FIRST_FIELDS
 
 
@@ -139,11 +139,11 @@ class TopicPlan:
         self.awaited: Dict[str, str] = dict(topics)      # topic -> type, not yet subscribed
         self.topics: List[str] = list(self.awaited)
         self._type_warned: set = set()
-        self._every = Every(period_s)
+        self._looks = Every(period_s)
 
     def due(self, now: float) -> bool:
         """Time to look again (only while a topic is awaited)?"""
-        return bool(self.awaited) and self._every.due(now)
+        return bool(self.awaited) and self._looks.due(now)
 
     def discover(self, publishers_of: Callable[[str], Sequence]) -> List[Discovered]:
         """Look at every awaited topic's publishers: those with a publisher of their type are

@@ -42,8 +42,8 @@ class RecordingStopped(Exception):
     """The recording stopped because its file could not be written; ``str``: the one line."""
 
 
-def _log_time(held: tuple) -> int:
-    return held[2]
+def _by_log_time(message: tuple) -> int:
+    return message[2]
 
 
 class Recording:
@@ -67,7 +67,7 @@ class Recording:
         self.closed = False
         self._held: list = []               # (topic, cdr, log time, publish time) not written
         self._last_log_time = 0
-        self._now_ns = now_ns
+        self._clock_ns = now_ns
         self._lost_every = Every(LOST_CHECK_PERIOD_S)
         self.writer = BagWriter(output, chunk_size=chunk_size, compression=compression,
                                 chunk_interval=chunk_interval)
@@ -105,10 +105,10 @@ class Recording:
         (``info['received_timestamp']``, else now) and publish time (the CDR's leading stamp
         if ``stamped``, else the log time)."""
         hold = self._held.append
-        now_ns = self._now_ns
+        clock_ns = self._clock_ns
 
         def on_message(cdr: bytes, info: dict) -> None:
-            received = info.get('received_timestamp') or now_ns()
+            received = info.get('received_timestamp') or clock_ns()
             hold((topic, cdr, received, stamp_ns(cdr, received) if stamped else received))
         return on_message
 
@@ -125,16 +125,16 @@ class Recording:
         is written with the last log time. So every chunk's time range starts where the
         previous one ended.
         """
-        held = self._held
-        if not held:
+        waiting = self._held
+        if not waiting:
             return
-        held.sort(key=_log_time)            # stable: per topic, the order of reception
-        n = len(held) if cut is None else bisect.bisect_right(held, cut, key=_log_time)
+        waiting.sort(key=_by_log_time)      # stable: per topic, the order of reception
+        n = len(waiting) if cut is None else bisect.bisect_right(waiting, cut, key=_by_log_time)
         if self.failure:
             raise RecordingStopped(self.failure)
         write, last = self.writer.write, self._last_log_time
         try:
-            for topic, cdr, log_time, publish_time in held[:n]:
+            for topic, cdr, log_time, publish_time in waiting[:n]:
                 if log_time < last:
                     log_time = last
                     self.clamped_log_times += 1
@@ -143,7 +143,7 @@ class Recording:
         except OSError as exc:
             raise self._stop(exc) from None
         self._last_log_time = last
-        del held[:n]
+        del waiting[:n]
 
     # -------------------------------------------------------------------- losses
     def lost_due(self, now: float) -> bool:
