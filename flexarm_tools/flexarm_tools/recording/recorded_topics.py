@@ -1,4 +1,4 @@
-"""Which topics the recorder records and when it subscribes them (ROS-free: no rclpy, no DDS).
+"""Which topics the recorder records and when it subscribes them (no rclpy, no DDS).
 
 `DEFAULT_TOPICS` are the flexarm topics; `topic_specs` checks ``name:pkg/msg/Type`` strings at
 start-up (a bad one is refused with the string and what is wrong, not at discovery).
@@ -13,6 +13,8 @@ import importlib
 import struct
 from dataclasses import dataclass
 from typing import Callable, Dict, List, Sequence, Tuple
+
+from rosidl_parser import definition as idl      # the generated classes' field types (no DDS)
 
 from flexarm_tools.recording.mcap_io import message_definition
 
@@ -80,13 +82,10 @@ def topic_specs(specs: Sequence[str]) -> List[Tuple[str, str]]:
 
 
 def has_leading_stamp(msg_class) -> bool:
-    """True if the CDR of this type starts with a stamp (Header or Time first field).
-
-    (Of rosidl's field types only a ``NamespacedType`` has ``namespaced_name``.)
-    """
+    """True if the CDR of this type starts with a stamp (Header or Time first field)."""
     fields = msg_class.SLOT_TYPES
-    namespaced_name = getattr(fields[0], 'namespaced_name', None) if fields else None
-    return namespaced_name is not None and tuple(namespaced_name()) in _STAMPED_FIRST_FIELDS
+    return bool(fields) and isinstance(fields[0], idl.NamespacedType) and (
+        tuple(fields[0].namespaced_name()) in _STAMPED_FIRST_FIELDS)
 
 
 def stamp_ns(cdr: bytes, fallback: int) -> int:
