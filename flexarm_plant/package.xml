@@ -12,6 +12,9 @@
        rosdep key (installed from requirements.txt, where every version is pinned). -->
   <exec_depend>rclpy</exec_depend>
   <exec_depend>flexarm_msgs_cfg</exec_depend>
+  <!-- sensor mode: the driver runs the estimator's ROS-free EKF core on its own readings
+       (driver_estimate.py); the controller never imports the plant -->
+  <exec_depend>flexarm_controller</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

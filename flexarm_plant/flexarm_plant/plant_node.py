@@ -9,6 +9,10 @@ flexarm/arm_markers. Subscribes, by ``accept`` and ``command_input``: flexarm/fe
 flexarm/effort_command (stamped with the state it answers), effort_controller/commands (real
 time, judged by arrival). Service ~/set_active (std_srvs/SetBool): torque disabled (ramped to
 zero) / enabled. Lock-step runs equal the offline simulator to the bit.
+
+Sensor mode (``sensors``): the driver's sensors' readings on flexarm/sensors/* (sensor_messages.py);
+the driver evaluates a feedback command on its own estimate from those readings and the torque
+it applied (driver_estimate.py), never on the true state.
 """
 from __future__ import annotations
 
@@ -45,11 +49,10 @@ class PlantNode(NodeShell):
         self.pub_markers = (self.publisher("arm_markers", contract.ARM_MARKERS, "markers")
                             if self.marker_every else None)
         self.sensor_pub = None           # sensor mode (issue 9): readings on flexarm/sensors/*
-        if s.sensors:
-            from flexarm_msgs_cfg.sensor_config import load_sensors
+        if self.sim.sensing is not None:  # (the driver's own sensors, its estimator reads them)
             from .sensor_messages import SensorPublisher
-            self.sensor_pub = SensorPublisher(self.node, load_sensors(s.sensors),
-                                              self.sim.plant.model, contract.qos("data"))
+            self.sensor_pub = SensorPublisher(self.node, self.sim.sensing.channels,
+                                              contract.qos("data"))
         self.subs_cmd = [                 # (lock-step waits for a publisher of one)
             self.loop.subscribe(key, topic, contract.qos("commands"),
                                 functools.partial(self._on_command, key))
@@ -77,7 +80,7 @@ class PlantNode(NodeShell):
     def _publish_state(self, stamp_ns: int) -> None:
         x = self.sim.x
         if self.sensor_pub is not None:
-            self.sensor_pub.publish(stamp_ns, x)
+            self.sensor_pub.publish(self.sim.take_readings())
         self.pub_js.publish(self.js_codec.encode(stamp_ns, position=x[0:2], velocity=x[N:N + 2],
                                                  effort=self.sim.tau_applied))
         self.pub_es.publish(self.es_codec.encode(stamp_ns, position=x[2:N], velocity=x[N + 2:]))

@@ -9,17 +9,15 @@
 
 header.stamp = the time the sensor read the arm (the state's stamp); a message is published at
 the first state sample at or after its arrival (stamp + latency). The readings come from the
-ROS-free `sensors.SensorStream`; this module only fills messages, serialized from templates
+ROS-free `sensors.SensorStream` of the driver (`driver_estimate.DriverEstimate`: the driver's own
+estimator reads the same ones); this module only fills messages, serialized from templates
 (`cdr.JointStateCodec`, `cdr.StampedDoublesCodec`: per message the stamp and the reading; with
 rclpy message objects the five readings of a sample cost ~0.5 ms of the plant's 1 ms tick).
 """
 from __future__ import annotations
 
 from flexarm_msgs_cfg import cdr
-from flexarm_msgs_cfg.sensor_config import SensorConfig, channel_topic
-from flexarm_msgs_cfg.robot import RobotModel
-
-from .sensors import SensorStream
+from flexarm_msgs_cfg.sensor_config import channel_topic
 
 _TYPE_NAMES = {"encoders": "sensor_msgs/msg/JointState",
                "tip_deflection": "geometry_msgs/msg/PointStamped",
@@ -39,18 +37,18 @@ def _template(group: str, variance: float) -> list:
 
 
 class SensorPublisher:
-    """Publishers of every channel of a sensor file on ``node``; ``publish(t_ns, x)`` per state."""
+    """Publishers of every channel (`sensor_config.Channel`, the sensor stream's) on ``node``;
+    ``publish(samples)`` per state sample with the readings that have arrived by it."""
 
-    def __init__(self, node, config: SensorConfig, model: RobotModel, qos):
+    def __init__(self, node, channels, qos):
         from geometry_msgs.msg import PointStamped, Vector3Stamped
         from sensor_msgs.msg import Imu, JointState
-        self.stream = SensorStream(config, model)
-        self.stream.reset(0)
+        self.channels = list(channels)
         types = {"encoders": JointState, "tip_deflection": PointStamped,
                  "tip_slope": Vector3Stamped, "tip_gyros": Imu}
         self.pubs = {}
         self._codec = {}              # channel index -> (publisher, codec)
-        for k, c in enumerate(self.stream.channels):
+        for k, c in enumerate(self.channels):
             topic = channel_topic(c)
             if topic not in self.pubs:
                 self.pubs[topic] = node.create_publisher(types[c.group], topic, qos)
@@ -58,15 +56,15 @@ class SensorPublisher:
                 self._codec[k] = (self.pubs[topic], cdr.StampedDoublesCodec(
                     _TYPE_NAMES[c.group], f"link{c.index + 1}_base",
                     _template(c.group, c.variance)))
-        enc = [c for c in self.stream.channels if c.group == "encoders"]
+        enc = [c for c in self.channels if c.group == "encoders"]
         self._encoders = None
         if enc:
             self._encoders = (self.pubs[channel_topic(enc[0])], cdr.JointStateCodec(
                 [f"joint{c.index + 1}" for c in enc], ("position",)))
         self.published = 0
 
-    def publish(self, t_ns: int, x) -> None:
-        for s in self.stream.due(t_ns, x):
+    def publish(self, samples) -> None:
+        for s in samples:
             if s.group == "encoders":
                 pub, codec = self._encoders
                 pub.publish(codec.encode(s.stamp_ns, position=s.values))

@@ -11,6 +11,11 @@ command is evaluated at every tick with the fresh state. A period is *missed* wh
 in force from its tick on does not answer the sample just before (an older one is held).
 Lock-step: the answer to x_k is offered at tick k and applied over [t_k, t_k+1] (bypassing
 arrival times), so a run equals the offline simulator to the bit.
+
+Sensor mode (``sensing``, a `driver_estimate.DriverEstimate`): at each sample the driver's
+sensors read the arm, their readings that have arrived are kept for publication (`take_readings`)
+and go to the driver's own estimator with the torque it applied; the command in force is then
+evaluated on that estimate x̂ (``x_driver``), as a real arm's driver must, never on the true x.
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.robot import JOINT_NAMES
 from flexarm_plant.command_guard import CommandGuard, PlantInput
 from flexarm_plant.driver import DEFAULT_HOLD_TIMEOUT, DEFAULT_RAMP_TIME, DriverTick
+from flexarm_plant.driver_estimate import DriverEstimate, DriverEstimateError
 from flexarm_plant.plant import Plant, PlantError
 from flexarm_plant.tick import Histogram, LatencyTracker, TickClock
 
@@ -85,7 +91,7 @@ class SimulatedDriver:
                  created_ns: int = 0, start_ns: int = 0, accept: str = "both",
                  hold_timeout_s: float = DEFAULT_HOLD_TIMEOUT,
                  ramp_time_s: float = DEFAULT_RAMP_TIME,
-                 effort_hold_timeout_s: float | None = None):
+                 effort_hold_timeout_s: float | None = None, sensing=None):
         self.plant = plant
         self.x = np.ascontiguousarray(x0, float).copy()
         self.dt_ns, self.dt, self.nsteps = dt_ns, dt_ns * 1e-9, nsteps
@@ -111,6 +117,8 @@ class SimulatedDriver:
         self.last_stamp = 0               # stamp of the newest sample
         self.spent_ns = {}                # lock-step: wall time per part of a step, summed
         self.published = self.republished = 0   # joint_states (= elastic_states) messages
+        self.sensing = sensing            # sensor mode: the driver's sensors and estimate
+        self.readings = []                # sensor readings arrived by the newest sample
 
     @classmethod
     def from_scenario(cls, sc, s: PlantSettings, realtime: bool,
@@ -122,10 +130,36 @@ class SimulatedDriver:
         nsteps = int(round(sc.duration * 1e9 / dt_ns)) + 1
         plant = Plant(sc.plant_model(), sc.max_substep)
         plant.step(np.asarray(sc.x0, float), np.zeros(2), dt_ns * 1e-9)   # compile now
+        sensing = None
+        if s.sensors:
+            from flexarm_msgs_cfg.sensor_config import load_sensors
+            sensing = DriverEstimate.from_scenario(sc, load_sensors(s.sensors), plant.model)
+            sensing.warm_up(dt_ns)
         return cls(plant, sc.x0, dt_ns, nsteps, JOINT_NAMES, s.effort_limit,
                    int(round(s.command_timeout * 1e9)), int(s.max_lag * 1e9), realtime,
                    active=s.start_active, created_ns=clock(), accept=s.accept,
-                   hold_timeout_s=s.hold_timeout, ramp_time_s=s.ramp_time)
+                   hold_timeout_s=s.hold_timeout, ramp_time_s=s.ramp_time, sensing=sensing)
+
+    @property
+    def x_driver(self) -> np.ndarray:
+        """The state a feedback command is evaluated on: the true x, or in sensor mode the
+        driver's own estimate x̂ of the newest sample."""
+        return self.x if self.sensing is None else self.sensing.x_hat
+
+    def take_readings(self) -> list:
+        """The sensor readings of the newest sample, once (a re-published state has none)."""
+        out, self.readings = self.readings, []
+        return out
+
+    def _sense(self, stamp_ns: int) -> None:
+        """Sensor mode: the sample's readings, and the driver's estimate advanced to it with
+        the torque applied over the period that ends there."""
+        if self.sensing is None or self.error:
+            return
+        try:
+            self.readings = self.sensing.read(stamp_ns, self.x, self.tau_applied)
+        except DriverEstimateError as exc:
+            self.error = f"driver estimator stopped at t = {stamp_ns * 1e-9:.6f} s: {exc}"
 
     def step(self, tau, t_s: float) -> bool:
         """Integrate one period with ``tau``; False (and `error`) where the plant fails."""
@@ -147,7 +181,9 @@ class SimulatedDriver:
 
     def lockstep_step(self, stamp_ns: int) -> bool:
         """Lock-step: the answer to the sample ``stamp_ns`` (taken) applied over one period."""
-        return self.step(self.input.tick(stamp_ns, self.x, stamp_ns), stamp_ns * 1e-9)
+        if self.error:
+            return False
+        return self.step(self.input.tick(stamp_ns, self.x_driver, stamp_ns), stamp_ns * 1e-9)
 
     def run_lockstep(self, publish, wait_answer, between=lambda: None,
                      clock=time.perf_counter_ns) -> None:
@@ -180,6 +216,8 @@ class SimulatedDriver:
     def advance(self, k: int, now_ns: int) -> bool:
         """Real time, tick k > 0: integrate the period that ends at it with the torque chosen
         at tick k - 1."""
+        if self.error:                    # the driver's estimator stopped at the last sample
+            return False
         return self.step(self.tau_next, (k - 1) * self.dt)
 
     def sampled(self, k: int, stamp_ns: int, deadline_ns: int, mono_ns: int) -> bool:
@@ -187,12 +225,13 @@ class SimulatedDriver:
         torque from this tick on. Returns whether the command timeout began at this tick."""
         self.k = k
         prev, self.last_stamp = self.last_stamp, stamp_ns
+        self._sense(stamp_ns)
         if not self.realtime:
             return False
         now = self.ticks.local(mono_ns)
         self.input.guard.sample(stamp_ns, now)
         self.latency.published(stamp_ns, deadline_ns, mono_ns)
-        self.tau_next = self.input.tick(now, self.x, stamp_ns)
+        self.tau_next = self.input.tick(now, self.x_driver, stamp_ns)
         if k and self.driver.active_stamp_ns != prev:
             self.missed += 1              # not the answer to sample k - 1: an older one held
         return self.input.entered_timeout
@@ -224,8 +263,10 @@ class SimulatedDriver:
 
     def final_stats(self, wall_s: float, scenario: str, rate_hz: float) -> dict:
         """The stats_file of a run that ran (`run_stats`, the counters, completed, error)."""
+        extra = {} if self.sensing is None else {"driver_estimate": self.sensing.stats()}
         return {**self.run_stats(wall_s), "scenario": scenario, "rate_hz": rate_hz,
-                **self.counters(), "completed": self.k >= self.nsteps, "error": self.error}
+                **self.counters(), "completed": self.k >= self.nsteps, "error": self.error,
+                **extra}
 
     def unrun_stats(self, scenario: str) -> dict:
         """The stats_file of a run that never started (stopped while waiting for its peers)."""

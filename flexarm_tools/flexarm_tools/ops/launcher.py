@@ -332,11 +332,10 @@ def write_params(path: Path, scen, mode: str, extra_plant: dict, sensors: str | 
     doc = {"flexarm_plant": {"ros__parameters": {**common, **plant}},
            "flexarm_controller": {"ros__parameters": {**common, **ctrl}}}
     if sensors:   # issue 9: the plant publishes sensor readings, the estimator node reads them
+        # the plant's driver then evaluates a feedback command on its own estimate, from its
+        # own sensors (driver_estimate.py), never on the true state: it takes both kinds, as
+        # without sensors (a plain effort with one period of delay runs away at 250 Hz)
         doc["flexarm_plant"]["ros__parameters"]["sensors"] = sensors
-        # the controller's x0 is then an estimate: a simulated driver closing the local
-        # feedback K (x - x0) with the TRUE modal state would have what no real driver has
-        # (docs/estimator.md); with sensors it takes the plain effort, as the offline loop does
-        doc["flexarm_plant"]["ros__parameters"]["accept"] = "effort"
         doc[contract.ESTIMATOR_NODE] = {"ros__parameters": {**common, "sensors": sensors}}
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
 

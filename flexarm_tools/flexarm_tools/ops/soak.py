@@ -39,7 +39,8 @@ SIGINT, the recording is read back (`recording.reader`) and one JSON summary is 
                   2 x the lock-step run's, 0 messages lost (a verdict line on stderr too)
 
 ``--sensors FILE`` (issue 9): as scripts/run --sensors, the plant in sensor mode (readings on
-flexarm/sensors/*, plain effort commands only), the estimator node between it and the
+flexarm/sensors/*; its driver evaluates a feedback command on its own estimate from its own
+sensors, `flexarm_plant.driver_estimate`), the estimator node between it and the
 controller (which reads the estimates, flexarm/estimate/*); the estimator runs like the nodes
 (SCHED_FIFO, ``sched_priority``). The summary then has
 
@@ -336,10 +337,8 @@ class Rig:
         self.sensors = sensors
         self.estimator_params = None
         if sensors:
-            # the controller's x0 is an estimate: the simulated driver takes the plain effort
-            # (a local feedback closed with the true modal state is what no real driver has;
-            # launcher.write_params, docs/estimator.md)
-            self.plant_params.update(sensors=sensors, accept="effort")
+            # the driver evaluates a feedback command on its own estimate (launcher.write_params)
+            self.plant_params.update(sensors=sensors)
             self.estimator_params = {**common, "sensors": sensors, **(estimator or {})}
         self.procs: dict[str, Proc] = {}
         self.probe = Probe(domain_id)
@@ -641,7 +640,7 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
     ``controller_rate``: the controller slower than the plant (multi-rate); ``command``:
     feedback (the plant takes the feedback command) or effort (plain effort only);
     ``sensors``: a sensor file, the estimator node between the sensors and the controller
-    (the plant then takes plain efforts only, whatever ``command``)."""
+    (the plant's driver evaluates a feedback command on its own estimate)."""
     warmup = min(10.0, duration / 6.0) if warmup is None else warmup
     plant_p, ctrl_p = dict(node_params or {}), dict(node_params or {})
     if command == "effort":
