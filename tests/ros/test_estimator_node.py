@@ -113,23 +113,19 @@ def test_realtime_on_estimates_has_the_estimate_columns(repo_root, tmp_path, ros
     first = np.flatnonzero(have)[:5]
     assert np.abs(data[first, c["theta1_hat"]] - data[first, c["theta1"]]).max() < 1e-2
     # the arm obeyed the controller for most of the run (a latched overspeed stop of the
-    # controller leaves run.csv and the exit codes as they are: the plant counts what it took)
+    # controller leaves run.csv and the exit codes as they are: the plant counts what it took).
+    # Until the driver had its own estimate (flexarm_plant/driver_estimate.py) this was the
+    # recorded expected failure: the plant in sensor mode took the plain effort only, and at
+    # 250 Hz with one period of delay that loop runs away, on estimates and on the true state
+    # alike (tests/unit/test_driver_estimate.py); the controller stopped for overspeed after
+    # 169 answers (0.7 s) while every row had its estimate. Now the driver evaluates the
+    # feedback command on its own estimate, as without sensors on its state. (The controller
+    # sends both kinds for each sample and the plant takes both: the samples answered are the
+    # larger count, not the sum.)
     st = info["plant_stats"]
-    obeyed = (st["accepted_effort"] + st["accepted_feedback"]) / max(st["periods"], 1)
-    if have.mean() <= 0.9 or r.returncode or obeyed < 0.9:
-        # measured on the shared 2-core machine (load 7-10): the estimator node, descheduled
-        # for 15-90 ms at a time, lost state samples (its reader kept the newest 10) and
-        # answered only ~15 % of them. Since it runs SCHED_FIFO and reads every sample, 98.6 %
-        # had an estimate (load 8-13), but the plain-effort loop through it had a command
-        # latency of p50 7 ms and stopped for overspeed at once; see docs/estimator.md,
-        # "Through the nodes"
-        # At 250 Hz (2026-12-16 15:20) every row had an estimate, but the plain-effort loop
-        # on estimates ran away: the controller stopped for overspeed after 169 answers (0.7 s).
-        # Offline the same (scripts/simulate --sensors realistic --rate 250 --delay-periods 1:
-        # ran away at 0.16 s); the feedback command tracks there (theta2 RMS 1.2e-3 rad), but
-        # through the nodes the driver would need its own estimate to evaluate it (not built)
-        pytest.xfail(f"real time: {int(have.sum())} of {len(data)} rows have an estimate; "
-                     f"the plant took commands on {obeyed:.0%} of its periods; "
-                     f"{info['error'] or 'the run ended cleanly'}")
-    # (after the expected failure: a run whose plant stopped early has fewer rows)
+    obeyed = max(st["accepted_effort"], st["accepted_feedback"]) / max(st["periods"], 1)
+    assert r.returncode == 0, f"scripts/run failed ({r.returncode}): {info['error']}"
+    assert have.mean() > 0.9, f"{int(have.sum())} of {len(data)} rows have an estimate"
+    assert obeyed >= 0.9, f"the plant took commands on {obeyed:.0%} of its periods"
+    assert st["accepted_feedback"] > 0 and st["driver_estimate"]["counters"]["accepted"] > 0
     assert len(data) > rt_samples(1.0)

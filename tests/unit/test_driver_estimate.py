@@ -188,3 +188,16 @@ def test_the_loop_on_estimates_through_the_driver_tracks_like_the_true_state_loo
     ratio = rms_est / rms_true
     assert (ratio <= 1.5).all(), f"theta RMS on estimates / on the true state = {ratio}"
     assert d_est.final_stats(1.0, scen.name, RATE)["driver_estimate"]["counters"]["accepted"] > n
+
+
+@pytest.mark.parametrize("sensors", [None, "realistic"])
+def test_the_plain_effort_runs_away_in_that_loop_on_estimates_and_on_the_true_state(sensors):
+    """The root cause of the real-time failure on estimates: before, the plant in sensor mode
+    took the plain effort only, and at 250 Hz with one period of delay the plain-effort loop
+    leaves the arm's valid region within half a second on estimates and on the true state alike
+    (the estimator is not what fails; the held effort is open loop over the delay)."""
+    scen = scenario(1.0)
+    err, d = _nodes_loop(scen, sensors, kind="effort")
+    assert len(err) < d.nsteps // 2 and "not positive definite" in d.error, \
+        (len(err), d.error)
+    assert err.max() > 0.1            # rad: far off the trajectory before the plant stopped
