@@ -201,3 +201,28 @@ def test_the_plain_effort_runs_away_in_that_loop_on_estimates_and_on_the_true_st
     assert len(err) < d.nsteps // 2 and "not positive definite" in d.error, \
         (len(err), d.error)
     assert err.max() > 0.1            # rad: far off the trajectory before the plant stopped
+
+
+def test_simulate_on_estimates_evaluates_the_feedback_command_on_the_drivers_estimate(tmp_path):
+    """scripts/simulate --sensors --command feedback: the driver of the offline command path
+    gets its own estimate (the same sensors), as the plant node's: run.csv is the run with a
+    driver observer, not the one whose driver reads the true state."""
+    from flexarm_tools.recording.runfiles import read_csv
+    from flexarm_tools.sim.cli_simulate import main
+    from flexarm_tools.sim.command_path import CommandPath, run_command_path
+    from flexarm_tools.sim.latency import LatencyModel
+    from flexarm_tools.sim.simulation import CSV_COLUMNS
+    out = tmp_path / "o"
+    assert main(["--scenario", "paper-3.2-sine", "--rate", "250", "--discretization", "sampled",
+                 "--duration", "0.3", "--out", str(out), "--quiet", "--sensors", "realistic",
+                 "--command", "feedback", "--delay-periods", "1"]) == 0
+    _, got = read_csv(out / "run.csv")
+    scen = scenario(0.3)
+    path = CommandPath(command="feedback", latency=LatencyModel(1))
+    nc = len(CSV_COLUMNS)
+
+    def run(driver_observer):
+        return run_command_path(scen, path, observer=make_observer("realistic", scen),
+                                driver_observer=driver_observer).log[:, :nc]
+    np.testing.assert_array_equal(got[:, :nc], run(make_observer("realistic", scen)))
+    assert not np.array_equal(got[:, :nc], run(None))

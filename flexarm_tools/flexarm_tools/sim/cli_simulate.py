@@ -200,7 +200,12 @@ def main(argv=None) -> int:
         extra, extra_summary = ESTIMATE_COLUMNS, estimator_summary(res, observer)
     elif observer is not None:
         from .command_path import run_command_path
-        res = run_command_path(scen, path, observer=observer, log_every=every)
+        from .observer import make_observer
+        # a feedback command is evaluated by the driver on its own estimate (the same sensors:
+        # same file and seed), never on the true state, as the plant node's driver does
+        dobs = make_observer(args.sensors, scen) if path.command == "feedback" else None
+        res = run_command_path(scen, path, observer=observer, driver_observer=dobs,
+                               log_every=every)
     elif not path.plain:
         res = simulate(scen, every, progress=not args.quiet and scen.duration * c.rate_hz > 2e4,
                        path=path)
