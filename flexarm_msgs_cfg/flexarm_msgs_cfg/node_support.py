@@ -460,16 +460,18 @@ def run_main(node_name: str, make_and_run, args=None) -> int:
             pass
 
 
-def finish_publishers(publishers, timeout_s: float = 2.0) -> None:
+def finish_publishers(publishers, timeout_s: float = 2.0) -> bool:
     """Wait (bounded) until every reliable subscriber acknowledged what we published, so that a
-    recorder gets the last samples before this process leaves the graph."""
+    recorder gets the last samples before this process leaves the graph. True if all did."""
     from rclpy.duration import Duration
     deadline = time.monotonic() + timeout_s
+    acked = True
     for pub in publishers:
         left = deadline - time.monotonic()
         if left <= 0:
-            break
+            return False
         try:
-            pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+            acked = bool(pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))) and acked
         except Exception:
-            pass
+            acked = False
+    return acked

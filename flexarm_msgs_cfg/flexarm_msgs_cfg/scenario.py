@@ -272,18 +272,14 @@ class Scenario:
                        prefix: str = ""):
         """The same scenario with command-line overrides applied (validated; ``prefix`` is put
         before the names in errors, e.g. "--")."""
+        check_overrides(duration=duration, rate_hz=rate_hz, discretization=discretization,
+                        law=law, prefix=prefix)
         c = self.controller
         if rate_hz is not None:
-            check_rate(rate_hz, f"{prefix}rate")
             c = replace(c, rate_hz=float(rate_hz))
         if discretization is not None:
-            if discretization not in DISCRETIZATION_NAMES:
-                raise ParameterError(f"{prefix}discretization: {discretization!r} is not one of "
-                                     f"{list(DISCRETIZATION_NAMES)}")
             c = replace(c, discretization=discretization)
         if law is not None:
-            if law not in LAW_NAMES:
-                raise ParameterError(f"{prefix}law: {law!r} is not one of {list(LAW_NAMES)}")
             c = replace(c, law=law)
         s = replace(self, controller=c)
         if duration is not None:
@@ -343,30 +339,48 @@ class Scenario:
         if plant.has("structural_damping_factor"):
             damping = plant.number("structural_damping_factor", dim="damping_factor",
                                    nonnegative=True, max=DAMPING_FACTOR_MAX)
-        # robot: a file name or the robot mapping inline
+        init = root.section("initial_state", {}).allow("theta", "delta", "dtheta", "ddelta")
+        theta0 = init.vector("theta", 2, [0.0, 0.0], dim="angle", min=-ANGLE_MAX, max=ANGLE_MAX)
+        dtheta0 = init.vector("dtheta", 2, [0.0, 0.0], dim="angular_rate", min=-RATE0_MAX,
+                              max=RATE0_MAX)
+        duration = root.number("duration", dim="time", positive=True, max=DURATION_MAX)
+        traj = read_trajectory(root.section("trajectory"), base)
+        # the robot after the scenario's own keys: its checks are physics (H(q) > 0, numpy), and
+        # the first-use check without numpy (flexarm_tools/precheck.py) judges what comes before
         if isinstance(root.raw("robot", None), dict):
             robot = read_robot(root.section("robot"), f"{source or label} (inline)")
         else:
             rp = find_config(root.string("robot", DEFAULT_ROBOT), base)
             robot = load_robot_params(rp)
-        init = root.section("initial_state", {}).allow("theta", "delta", "dtheta", "ddelta")
         b = robot.delta_bound
         x0 = np.concatenate([
-            init.vector("theta", 2, [0.0, 0.0], dim="angle", min=-ANGLE_MAX, max=ANGLE_MAX),
+            theta0,
             # at |delta| >= delta_bound the supervisor would stop at t = 0
             init.vector("delta", 4, [0.0] * 4, dim="length", min=-b, max=b),
-            init.vector("dtheta", 2, [0.0, 0.0], dim="angular_rate", min=-RATE0_MAX,
-                        max=RATE0_MAX),
+            dtheta0,
             init.vector("ddelta", 4, [0.0] * 4, dim="velocity", min=-RATE0_MAX, max=RATE0_MAX)])
-        traj = read_trajectory(root.section("trajectory"), base)
         return cls(name=root.string("name", Path(source).stem if source else "scenario"),
-                   duration=root.number("duration", dim="time", positive=True,
-                                        max=DURATION_MAX),
+                   duration=duration,
                    robot=robot, plant_damping_factor=damping,
                    max_substep=plant.number("max_substep", DEFAULT_MAX_SUBSTEP, dim="time",
                                             positive=True, max=MAX_SUBSTEP_MAX),
                    controller=ctrl, trajectory=traj, x0=x0, source=source,
                    description=root.string("description", ""))
+
+
+def check_overrides(*, duration=None, rate_hz=None, discretization=None, law=None,
+                    prefix: str = "") -> None:
+    """`Scenario.with_overrides`'s checks on their own, before any file is read (so that the
+    first-use check, which has no numpy for the robot's checks, judges them too)."""
+    if rate_hz is not None:
+        check_rate(rate_hz, f"{prefix}rate")
+    if discretization is not None and discretization not in DISCRETIZATION_NAMES:
+        raise ParameterError(f"{prefix}discretization: {discretization!r} is not one of "
+                             f"{list(DISCRETIZATION_NAMES)}")
+    if law is not None and law not in LAW_NAMES:
+        raise ParameterError(f"{prefix}law: {law!r} is not one of {list(LAW_NAMES)}")
+    if duration is not None:
+        check_duration(duration, f"{prefix}duration")
 
 
 def load_scenario(name_or_path) -> Scenario:

@@ -14,12 +14,17 @@ that stops it. Exit codes of this module: 0 = the checks passed, or could not be
 decides; 2 = bad input, the one line is printed, stop; 3 = the command finished without
 reaching its checkpoint (``--help``): its output is printed, nothing to set up for it.
 
-The light venv has numpy and PyYAML (what the strict loaders of flexarm_msgs_cfg import), not
-numba: its compiler (llvmlite) is most of the download. Every compiled function of flexarm comes
-through `flexarm_msgs_cfg.jit`, so without numba that one module is replaced by a stand-in whose
-functions, if called, end the check as "not judged" (a validation never runs compiled code; if
-one did, the real run would judge it). Likewise a module the light venv lacks (mcap for replay's
-reader) leaves that check to the real run.
+The check needs only PyYAML (the strict loaders of flexarm_msgs_cfg): the venv's, or the base
+interpreter's when it has one (``--check-env`` prints which), so that a refusal on first use
+downloads nothing. numba and numpy are replaced by stand-ins when absent: their download (with
+llvmlite) took up to a minute, and a validation needs neither. Every compiled function comes
+through `flexarm_msgs_cfg.jit`, whose stand-in refuses to run; the numpy stand-in gives names
+that modules can import, annotate with and even compute module constants from, and ends the
+check when a value has to become a Python one (`_Unjudged`). Ending means "not judged": the
+real run, set up, decides. So the check judges what the loaders validate before any numpy
+result is used (keys, units, ranges of the scenario's own entries; the robot's physics checks
+come after them, `Scenario.from_dict`). Likewise a module the light venv lacks (mcap for
+replay's reader) leaves that check to the real run.
 
 What the check prints is held back and shown only when it stops the command (2 or 3), so a
 passing check adds nothing to the real run's output.
@@ -36,7 +41,7 @@ from typing import NamedTuple
 PASSED, BAD_INPUT, FINISHED = 0, 2, 3
 
 
-class NotJudged(Exception):
+class NotJudged(BaseException):
     """Compiled code was called in check mode without numba: the check cannot judge."""
 
 
@@ -63,6 +68,64 @@ def _jit_stand_in():
 
     m.njit, m.njit_fast, m.bind = njit, njit_fast, bind
     return m
+
+
+class _Unjudged(type):
+    """What the numpy stand-in gives for every name: a class that can be annotated, subscripted,
+    subclassed and tested with isinstance (always False). Calls and arithmetic give it back, so
+    that modules with numpy constants import; turning it into a Python value (bool, float, int,
+    len, iteration, comparison, text) ends the check as "not judged" (`NotJudged`)."""
+
+    def __getattr__(cls, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return _unjudged(f"{cls.__qualname__}.{name}")
+
+    def _same(cls, *args, **kwargs):
+        return cls
+
+    def _refuse(cls, *args, **kwargs):
+        raise NotJudged(f"{cls.__qualname__} needs numpy")
+
+    __call__ = __getitem__ = __setitem__ = __eq__ = __ne__ = __neg__ = __pos__ = __abs__ = _same
+    __add__ = __radd__ = __sub__ = __rsub__ = __mul__ = __rmul__ = __truediv__ = _same
+    __rtruediv__ = __floordiv__ = __pow__ = __rpow__ = __matmul__ = __rmatmul__ = _same
+    __and__ = __or__ = __invert__ = _same
+    __hash__ = type.__hash__
+    __float__ = __int__ = __index__ = __bool__ = __len__ = __iter__ = __contains__ = _refuse
+    __lt__ = __le__ = __gt__ = __ge__ = __format__ = __str__ = _refuse
+
+
+_UNJUDGED: dict[str, type] = {}
+
+
+def _unjudged(qualname: str) -> type:
+    """The one stand-in of ``qualname`` (``np.float64 is np.float64``, as with numpy)."""
+    if qualname not in _UNJUDGED:
+        _UNJUDGED[qualname] = _Unjudged(qualname.rpartition(".")[2], (), {"__qualname__": qualname})
+    return _UNJUDGED[qualname]
+
+
+class _NumpyStandIn:
+    """Import hook: ``numpy`` and its submodules as stand-ins (the light venv has no numpy).
+    Names resolve at import, so modules that only annotate with numpy types or use it later
+    import; a validation that reaches numpy ends the check as "not judged"."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "numpy" or name.startswith("numpy."):
+            return importlib.util.spec_from_loader(name, self, is_package=True)
+        return None
+
+    def create_module(self, spec):
+        import types
+
+        m = types.ModuleType(spec.name, "stand-in of numpy for the first-use check")
+        m.__path__ = []
+        m.__getattr__ = lambda attr: _unjudged(f"{spec.name}.{attr}")   # PEP 562
+        return m
+
+    def exec_module(self, module):
+        pass
 
 
 class ChecksPassed(BaseException):
@@ -97,6 +160,11 @@ def verdict(module: str, argv: list[str]) -> Verdict:
     out, err = io.StringIO(), io.StringIO()
     if "flexarm_msgs_cfg.jit" not in sys.modules and importlib.util.find_spec("numba") is None:
         sys.modules["flexarm_msgs_cfg.jit"] = _jit_stand_in()
+    if importlib.util.find_spec("numpy") is None and not any(
+            isinstance(f, _NumpyStandIn) for f in sys.meta_path):
+        if "numpy" in sys.modules:          # None there: the import blocked; the stand-in's turn
+            del sys.modules["numpy"]
+        sys.meta_path.insert(0, _NumpyStandIn())     # before the path finders (a hidden numpy)
     _active = True
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):

@@ -59,10 +59,10 @@ def test_playback_republishes_the_recorded_bytes(run_dir, ros_env):
     node.create_subscription(JointState, "/joint_states", got.append, QoSProfile(
         depth=5000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
     proc = lifetime.popen([sys.executable, "-m", "flexarm_tools.recording.replay", str(run_dir / "run.mcap"),
-                             "--rate-factor", "5", "--topics", "/joint_states"], env=ros_env,
-                            stderr=subprocess.PIPE, text=True)
+                             "--rate-factor", "5", "--topics", "/joint_states", "--delay", "60"],
+                          env=ros_env, stderr=subprocess.PIPE, text=True)
     try:
-        t_end = time.monotonic() + 60
+        t_end = time.monotonic() + 120     # up to 60 s of discovery (--delay), then 0.2 s of play
         while time.monotonic() < t_end and (proc.poll() is None or len(got) < len(recorded)):
             rclpy.spin_once(node, timeout_sec=0.05)
             if proc.poll() is not None and len(got) >= len(recorded):
@@ -76,4 +76,5 @@ def test_playback_republishes_the_recorded_bytes(run_dir, ros_env):
         node.destroy_node()
         rclpy.shutdown()
     assert proc.returncode == 0, err
+    assert len(got) == len(recorded), f"{len(got)} of {len(recorded)} arrived; replay said: {err}"
     assert got == recorded

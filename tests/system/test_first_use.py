@@ -3,8 +3,8 @@
 
 The shared venv is never touched: the repository's files (tracked and new, as in the working
 tree) are copied into tmp_path, which has no .venv and no ros_ws/install, and the user's
-commands run there. Only `scripts/setup --check-env` may run (a venv with the few wheels the
-checks import); that the rest of the setup did not run is read from what it would have left:
+commands run there. Only `scripts/setup --check-env` may run (a venv, and PyYAML in it if no
+interpreter here has it); that the rest of the setup did not run is read from what it would have left:
 no requirements or colcon stamp, no ROS wheel in the venv, no ros_ws/build or install.
 """
 from __future__ import annotations
@@ -47,8 +47,9 @@ def setup_did_not_run(root: Path) -> None:
     assert not (venv / ".flexarm-requirements.sha256").exists()
     assert not (venv / ".flexarm-colcon.sha256").exists()
     site = list(venv.glob("lib/python3*/site-packages"))
-    assert site and (site[0] / "numpy").is_dir()        # only the check's wheels were installed
-    assert not (site[0] / "rclpy").exists() and not (site[0] / "numba").exists()
+    assert site                  # the venv exists; the check installs PyYAML at most, no numpy
+    for wheel in ("numpy", "rclpy", "numba"):
+        assert not (site[0] / wheel).exists(), wheel
     assert not (root / "ros_ws" / "install").exists()
     assert not (root / "ros_ws" / "build").exists()
 

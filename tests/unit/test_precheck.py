@@ -101,6 +101,71 @@ def test_the_commands_import_with_the_stand_in(module):
         sys.modules.update(saved)
 
 
+def test_the_numpy_stand_in_imports_and_refuses_values():
+    """Names, annotations and module constants work; a value needed as a Python one ends the
+    check as not judged (never a wrong verdict from a made-up number)."""
+    np = precheck._NumpyStandIn().create_module(
+        __import__("importlib.util").util.spec_from_loader("numpy", None))
+    X_TYP = np.array([1.0, 2.0]) * 2 + np.pi
+    assert not isinstance(1.0, np.ndarray) and np.float64 is np.float64
+    assert np.typing.NDArray[np.float64] is np.typing.NDArray
+    for use in (bool, float, int, len, iter, str, lambda v: v < 1, lambda v: f"{v:g}"):
+        with pytest.raises(precheck.NotJudged, match="needs numpy"):
+            use(X_TYP)
+
+
+def _without_numpy(fn):
+    """``fn()`` as on a first use with no numpy and no numba installed (in process: the real
+    modules are hidden while it runs and back afterwards)."""
+    import sys
+    saved, finders = dict(sys.modules), list(sys.meta_path)
+    try:
+        for name in [n for n in sys.modules if n.startswith(("flexarm_", "numba", "numpy"))]:
+            del sys.modules[name]
+        sys.modules["numpy"] = sys.modules["numba"] = None       # import numpy: ImportError
+        return fn()
+    finally:
+        sys.meta_path[:] = finders
+        for name in set(sys.modules) - set(saved):
+            del sys.modules[name]
+        sys.modules.update(saved)
+
+
+@pytest.mark.parametrize("entry, bad, words", [
+    ("  controller: {law: \"3.2\"}", "  controler: {law: \"3.2\"}",
+     ["s.yaml:", "scenario.controler", "did you mean `controller`?"]),
+    ("    theta: {value: [-90.0, 0.0], unit: deg}", "    theta: [-90.0, 0.0]",
+     ["s.yaml:15", "scenario.initial_state.theta", "angle without a unit"]),
+    ("    offset: {value: [-90.0, 0.0], unit: deg}", "    offset: [-90.0, 0.0]",
+     ["s.yaml:11", "scenario.trajectory.offset", "angle without a unit"]),
+])
+def test_without_numpy_a_bad_scenario_is_still_refused(tmp_path, entry, bad, words):
+    """First use downloads no numpy (it took up to a minute): the scenario's own keys and units
+    are judged with the stand-in, the same line as the real run's."""
+    from flexarm_msgs_cfg.params import SCENARIO_DIR
+    text = (SCENARIO_DIR / "paper-3.2-sine.yaml").read_text()
+    assert entry in text
+    scen = tmp_path / "s.yaml"
+    scen.write_text(text.replace(entry, bad))
+    argv = ["--scenario", str(scen), "--out", str(tmp_path / "o")]
+    real = precheck.verdict(SIMULATE, argv)
+    light = _without_numpy(lambda: (precheck.verdict(SIMULATE, argv),
+                                    getattr(__import__("sys").modules.get("numpy"), "__doc__", "")))
+    assert light[1].startswith("stand-in")                  # the check ran without numpy
+    assert light[0].outcome == real.outcome == "exit" and light[0].code == real.code == BAD_INPUT
+    assert light[0].err == real.err
+    for word in words:
+        assert word in light[0].err, (word, light[0].err)
+
+
+def test_without_numpy_a_valid_scenario_is_left_to_the_real_run(tmp_path):
+    """The robot's physics checks need numpy: not judged, so the setup and the run decide."""
+    argv = ["--scenario", "paper-3.2-sine", "--out", str(tmp_path / "o")]
+    v = _without_numpy(lambda: precheck.verdict(SIMULATE, argv))
+    assert v.outcome == "error" and "needs numpy" in v.error
+    assert _without_numpy(lambda: precheck.check(SIMULATE, argv)) == PASSED
+
+
 def test_checkpoint_is_a_no_op_outside_check_mode():
     precheck.checkpoint()                     # a real run goes on
 

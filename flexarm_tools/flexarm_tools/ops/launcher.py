@@ -52,6 +52,7 @@ import yaml
 
 from flexarm_msgs_cfg import contract
 from flexarm_msgs_cfg.params import ParameterError
+from flexarm_msgs_cfg.sensor_config import load_sensors
 
 from . import lifetime
 
@@ -611,16 +612,10 @@ def main(argv=None) -> int:
     if args.csv_from == "mcap" and not args.record:
         print("run: --csv-from mcap needs the recording (drop --no-record)", file=sys.stderr)
         return 2
-    try:
-        scen, every = resolve(args)
-        if args.sensors:   # the file and its observability, before any node starts
-            from ..sim.observer import make_observer
-            make_observer(args.sensors, scen)
-        if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
-            raise ParameterError(f"--timeout: must be a finite number of seconds > 0, got "
-                                 f"{args.timeout!r}")
-    except ParameterError as exc:
-        print(f"run: {exc}", file=sys.stderr)
+    # the options first, then the files (the first-use check judges these without numpy)
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        print(f"run: --timeout: must be a finite number of seconds > 0, got {args.timeout!r}",
+              file=sys.stderr)
         return 2
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         print(f"run: --domain-id {args.domain_id}: must be in 0..232", file=sys.stderr)
@@ -628,6 +623,16 @@ def main(argv=None) -> int:
     try:
         exported_domain()
     except ValueError as exc:
+        print(f"run: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if args.sensors:
+            load_sensors(args.sensors)
+        scen, every = resolve(args)
+        if args.sensors:   # the file and its observability, before any node starts
+            from ..sim.observer import make_observer
+            make_observer(args.sensors, scen)
+    except ParameterError as exc:
         print(f"run: {exc}", file=sys.stderr)
         return 2
     from ..precheck import checkpoint

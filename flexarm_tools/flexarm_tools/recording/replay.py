@@ -109,6 +109,10 @@ def controller_replay(path: Path, params: str | None, out: Path) -> dict:
     return report
 
 
+ACK_TIMEOUT_S = 10.0     # bound on waiting for the last acknowledgements (a stuck reader)
+MATCH_SETTLE_S = 0.5     # after our publisher matched, for the reader to match it back
+
+
 def play(path: Path, rate_factor: float, start: float, topics, loop: bool, clock: bool,
          delay: float = 2.0) -> int:
     """Republish the recorded bytes with their original timing (rclpy)."""
@@ -156,6 +160,16 @@ def play(path: Path, rate_factor: float, start: float, topics, loop: bool, clock
         if all(p.get_subscription_count() > 0 for p in pubs.values()):
             break
         time.sleep(0.02)
+    unheard = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
+    if unheard and not stop.stopped:
+        print(f"replay: no subscriber yet on {' '.join(unheard)} after --delay {delay:g} s; "
+              f"playing anyway", file=sys.stderr)
+    elif not stop.stopped:
+        # We may see the reader before it sees us, and a volatile reader drops (and acknowledges)
+        # what was sent before it matched: once, at load 6, 0 of 1001 arrived, all acknowledged.
+        settled = time.monotonic() + MATCH_SETTLE_S
+        while time.monotonic() < settled and not stop.stopped:
+            time.sleep(0.02)
     sent = 0
     try:
         while not stop.stopped:
@@ -176,8 +190,12 @@ def play(path: Path, rate_factor: float, start: float, topics, loop: bool, clock
             if not loop:
                 break
     finally:
-        finish_publishers(list(pubs.values()))   # reliable readers get the tail before we exit
+        # reliable readers get the tail before we exit; the bound only matters for a stuck reader
+        acked = finish_publishers(list(pubs.values()), ACK_TIMEOUT_S)
         print(f"replay: published {sent} messages", file=sys.stderr)
+        if not acked:
+            print(f"replay: a subscriber had not acknowledged every message after "
+                  f"{ACK_TIMEOUT_S:g} s; it may have missed some", file=sys.stderr)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

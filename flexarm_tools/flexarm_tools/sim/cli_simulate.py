@@ -13,7 +13,9 @@ import tempfile
 from pathlib import Path
 
 from flexarm_msgs_cfg.params import ParameterError
-from flexarm_msgs_cfg.scenario import DISCRETIZATION_NAMES, LAW_NAMES, PAPER_SCENARIOS, load_scenario
+from flexarm_msgs_cfg.sensor_config import load_sensors
+from flexarm_msgs_cfg.scenario import (DISCRETIZATION_NAMES, LAW_NAMES, PAPER_SCENARIOS,
+                                       check_overrides, load_scenario)
 
 from ..precheck import checkpoint
 from ..recording import runfiles
@@ -141,9 +143,10 @@ def check_out(out: Path) -> None:
 def resolve(args):
     """Scenario with the command-line overrides, and the row thinning factor; ``--out`` is
     checked (and created) too."""
-    scen = load_scenario(args.scenario).with_overrides(
-        duration=args.duration, rate_hz=args.rate, discretization=args.discretization,
-        law=args.law, prefix="--")
+    overrides = dict(duration=args.duration, rate_hz=args.rate,
+                     discretization=args.discretization, law=args.law, prefix="--")
+    check_overrides(**overrides)          # the options first, then the files
+    scen = load_scenario(args.scenario).with_overrides(**overrides)
     every = runfiles.log_every(scen.controller.rate_hz, args.log_rate)
     check_out(Path(args.out))
     return scen, every
@@ -168,11 +171,13 @@ def main(argv=None) -> int:
     observer = None
     out = Path(args.out)
     try:
+        path = resolve_path(args)              # the options and the sensor file first
+        if args.sensors:
+            load_sensors(args.sensors)
         scen, every = resolve(args)
         if args.sensors:
             from .observer import make_observer
             observer = make_observer(args.sensors, scen)
-        path = resolve_path(args)
         rates(scen, path)                      # the controller rate divides the plant's
         check_disk(out, scen, every, mcap=not args.no_mcap and path.plain)
     except ParameterError as exc:
