@@ -48,7 +48,6 @@ class CommandGuard:
     accepted: int = 0
     clamped: int = 0
     timeouts: int = 0
-    last_reason: str = ""
     last_rejection: Rejection | None = None
     _tau: list = field(default_factory=list)
     _stamp_ns: int = -1                  # stamp of the newest accepted command
@@ -77,15 +76,12 @@ class CommandGuard:
         """Stamp of the newest accepted command (-1: none yet)."""
         return self._stamp_ns
 
-    def reject(self, reason: Reject, detail: str) -> tuple[bool, str]:
-        """Count a rejection (also for what the node could not decode: ``malformed``);
-        (False, "reason: detail"), kept as `last_rejection` (the kind) and `last_reason`."""
+    def reject(self, reason: Reject, detail: str) -> Rejection:
+        """Count a rejection (also for what the node could not decode: ``malformed``) and keep
+        it as `last_rejection`; returns it (its kind and detail: no caller splits a text)."""
         self.rejected[reason] += 1
-        self.last_rejection = Rejection(Reject(reason), detail)
-        self.last_reason = str(self.last_rejection)
-        return False, self.last_reason
-
-    _reject = reject
+        self.last_rejection = rejection = Rejection(Reject(reason), detail)
+        return rejection
 
     def sample(self, stamp_ns: int, now_ns: int) -> None:
         """Register a published state sample: stamped commands may answer it until
@@ -94,23 +90,24 @@ class CommandGuard:
         if len(self._samples) > self.max_samples:
             self._samples.popitem(last=False)
 
-    def validate(self, names, effort) -> tuple[bool, str, list]:
+    def validate(self, names, effort) -> tuple[bool, Rejection | None, list]:
         """Structure, finiteness and clamping only (no time; no state change but the counters):
-        (ok, reason, tau in joint order, clamped to effort_limit)."""
+        (ok, the rejection or None, tau in joint order, clamped to effort_limit)."""
         n = len(self.joint_names)
         if names is not None and tuple(names) != tuple(self.joint_names):
             try:      # any order, by name; exactly the joints
                 effort = reorder_by_name(names, effort, self.joint_names, exact=True).tolist()
             except NamesError:
-                return (*self.reject(Reject.NAMES, f"got {list(names)}, expected "
-                                                    f"{list(self.joint_names)}"), [])
+                return False, self.reject(Reject.NAMES, f"got {list(names)}, expected "
+                                                        f"{list(self.joint_names)}"), []
             except LengthError:
-                return (*self.reject(Reject.LENGTH, f"{len(effort)} efforts for {n} joints"), [])
+                return False, self.reject(Reject.LENGTH, f"{len(effort)} efforts for {n} "
+                                                         "joints"), []
         if len(effort) != n:
-            return (*self.reject(Reject.LENGTH, f"{len(effort)} efforts for {n} joints"), [])
+            return False, self.reject(Reject.LENGTH, f"{len(effort)} efforts for {n} joints"), []
         for i, v in enumerate(effort):
             if not math.isfinite(v):
-                return (*self.reject(Reject.NONFINITE, f"effort[{i}] = {v!r}"), [])
+                return False, self.reject(Reject.NONFINITE, f"effort[{i}] = {v!r}"), []
         tau = []
         clamped = False
         for v, lim in zip(effort, self.effort_limit):
@@ -119,12 +116,12 @@ class CommandGuard:
             tau.append(c)
         if clamped:
             self.clamped += 1
-        return True, "", tau
+        return True, None, tau
 
     def offer(self, names, effort, stamp_ns: int, now_ns: int,
-              state_stamp_ns: int | None = None) -> tuple[bool, str]:
-        """Validate a command; returns (accepted, reason). ``names`` may be None for an unnamed
-        input (Float64MultiArray), which is then taken in joint order."""
+              state_stamp_ns: int | None = None) -> tuple[bool, Rejection | None]:
+        """Validate a command; returns (accepted, the rejection or None). ``names`` may be None
+        for an unnamed input (Float64MultiArray), which is then taken in joint order."""
         ok, why, tau = self.validate(names, effort)
         if not ok:
             return False, why
@@ -135,32 +132,33 @@ class CommandGuard:
         self._stamp_ns, self._received_ns = stamp_ns, now_ns
         self._timed_out = False
         self.accepted += 1
-        return True, ""
+        return True, None
 
     def check_stamp(self, stamp_ns: int, now_ns: int, state_stamp_ns: int | None = None,
-                    stamped: bool = True, max_age_ns: int | None = None) -> tuple[bool, str]:
+                    stamped: bool = True, max_age_ns: int | None = None
+                    ) -> tuple[bool, Rejection | None]:
         """Is a command answering the state ``stamp_ns`` fresh? (stale: older than the newest
         accepted; beyond ``max_age_ns``, default ``command_timeout``, behind ``state_stamp_ns``;
         with ``track_samples`` and ``stamped``: no state this driver published within
         ``max_age_ns``.)"""
         max_age = self.command_timeout_ns if max_age_ns is None else max_age_ns
         if stamp_ns < self._stamp_ns:
-            return self.reject(Reject.STALE, f"stamp {stamp_ns} ns older than the last accepted "
-                                             f"{self._stamp_ns} ns")
+            return False, self.reject(Reject.STALE, f"stamp {stamp_ns} ns older than the last "
+                                                    f"accepted {self._stamp_ns} ns")
         if state_stamp_ns is not None and state_stamp_ns - stamp_ns > max_age:
-            return self.reject(Reject.STALE, f"answers a state "
-                                             f"{(state_stamp_ns - stamp_ns) / 1e6:.3f} "
-                                             "ms old, beyond command_timeout")
+            return False, self.reject(Reject.STALE, f"answers a state "
+                                                    f"{(state_stamp_ns - stamp_ns) / 1e6:.3f} "
+                                                    "ms old, beyond command_timeout")
         if self.track_samples and stamped:
             published = self._samples.get(stamp_ns)
             if published is None:
-                return self.reject(Reject.STALE, f"stamp {stamp_ns} ns is no state this driver "
-                                                 "published recently")
+                return False, self.reject(Reject.STALE, f"stamp {stamp_ns} ns is no state this "
+                                                        "driver published recently")
             if now_ns - published > max_age:
-                return self.reject(Reject.STALE, f"answers a state published "
-                                                 f"{(now_ns - published) / 1e6:.3f} ms ago, beyond "
-                                                 f"{max_age / 1e6:g} ms")
-        return True, ""
+                return False, self.reject(Reject.STALE, f"answers a state published "
+                                                        f"{(now_ns - published) / 1e6:.3f} ms "
+                                                        f"ago, beyond {max_age / 1e6:g} ms")
+        return True, None
 
     def accept_stamp(self, stamp_ns: int, now_ns: int) -> None:
         """A command answering ``stamp_ns`` was accepted (counted; older ones are stale now)."""
@@ -200,7 +198,7 @@ class CommandGuard:
         d = {f"rejected_{k}": v for k, v in self.rejected.items()}
         d.update(rejected_commands=self.rejected_total, accepted_commands=self.accepted,
                  clamped_commands=self.clamped, command_timeouts=self.timeouts,
-                 last_rejection=self.last_reason)
+                 last_rejection=str(self.last_rejection or ""))   # its log line
         return d
 
 
@@ -244,9 +242,10 @@ class PlantInput:
         self.awaited, self.answer = stamp_ns, None
 
     def take_message(self, topic: str, data: bytes, now_ns: int, source_ns=None,
-                     last_state_ns: int = 0) -> tuple[bool, str, int | None]:
+                     last_state_ns: int = 0) -> tuple[bool, Rejection | None, int | None]:
         """A serialized command of ``topic`` (never raises): decoded, then as `take` or
-        `take_feedback`; returns (taken, why not, its stamp or None)."""
+        `take_feedback`; returns (taken, the rejection or None, its stamp or None). Not taken
+        with no rejection: valid but ignored (lock-step: no awaited answer; torque disabled)."""
         self.received[topic] += 1
         try:
             if topic == "feedback_command":
@@ -262,31 +261,32 @@ class PlantInput:
                 rec = cdr.decode_joint_state(data)
                 stamp, names, effort = rec.stamp_ns, rec.names, rec.effort.tolist()
         except cdr.CdrError as exc:
-            return False, self.guard.reject(exc.reason, str(exc))[1], None
+            return False, self.guard.reject(exc.reason, str(exc)), None
         return (*self.take(names, effort, stamp, now_ns, source_ns, last_state_ns), stamp)
 
-    def _lockstep_answer(self, stamp_ns, answer, source_ns) -> tuple[bool, str]:
+    def _lockstep_answer(self, stamp_ns, answer, source_ns) -> tuple[bool, None]:
         if stamp_ns is None:                 # an array cannot answer a lock-step sample
             self.ignored += 1
-            return False, ""
+            return False, None
         if source_ns is not None and source_ns < self.created_ns:
             self.guard.reject(Reject.STALE, "published before this plant started")
-            return False, ""
+            return False, None
         if stamp_ns == self.awaited and self.answer is None:
             self.answer = answer
             self.guard.accept_stamp(stamp_ns, 0)
-            return True, ""
+            return True, None
         self.ignored += 1                    # a repeated answer to an earlier state (or kind)
-        return False, ""
+        return False, None
 
     def take(self, names, effort, stamp_ns, now_ns: int, source_ns=None,
-             last_state_ns: int = 0) -> tuple[bool, str]:
+             last_state_ns: int = 0) -> tuple[bool, Rejection | None]:
         """A decoded effort command (``names`` None: an unnamed array, ``stamp_ns`` None: judged
         by arrival, taken as answering ``last_state_ns``); ``now_ns`` on the driver's clock.
-        Returns (taken, why not)."""
+        Returns (taken, the rejection or None)."""
         g = self.guard
         if self.driver.accept == "feedback":
-            return g.reject(Reject.KIND, "effort commands are not accepted (accept = feedback)")
+            return False, g.reject(Reject.KIND, "effort commands are not accepted (accept = "
+                                                "feedback)")
         if self.lockstep or not self.active:
             ok, why, tau = g.validate(names, effort)
             if not ok:
@@ -294,27 +294,29 @@ class PlantInput:
             if self.lockstep:
                 return self._lockstep_answer(stamp_ns, np.array(tau), source_ns)
             self.ignored_inactive += 1           # torque disabled: valid, but not applied
-            return False, ""
+            return False, None
         stamp = last_state_ns if stamp_ns is None else stamp_ns
         ok, why = g.offer(names, effort, stamp, now_ns)
         if ok:
             self.driver.offer_effort(g.tau, now_ns, stamp)
         return ok, why
 
-    def take_feedback(self, cmd, now_ns: int, source_ns=None) -> tuple[bool, str]:
-        """A decoded feedback command (flexarm_msgs_cfg.feedback.FeedbackCommand)."""
+    def take_feedback(self, cmd, now_ns: int, source_ns=None) -> tuple[bool, Rejection | None]:
+        """A decoded feedback command (flexarm_msgs_cfg.feedback.FeedbackCommand): (taken, the
+        rejection or None)."""
         g = self.guard
         if self.driver.accept == "effort":
-            return g.reject(Reject.KIND, "feedback commands are not accepted (accept = effort)")
+            return False, g.reject(Reject.KIND, "feedback commands are not accepted (accept = "
+                                                "effort)")
         bad = cmd.check()
         if bad is not None:    # a kind the guard does not count (stamp) is a malformed command
-            return g.reject(bad.reason if bad.reason in g.rejected else Reject.MALFORMED,
-                            bad.detail)
+            return False, g.reject(bad.reason if bad.reason in g.rejected else Reject.MALFORMED,
+                                   bad.detail)
         if self.lockstep:
             return self._lockstep_answer(cmd.stamp_ns, cmd, source_ns)
         if not self.active:
             self.ignored_inactive += 1
-            return False, ""
+            return False, None
         # a late local law is still the best one there is (it was shown stable with 500
         # periods of delay): it is taken while it may be held, not only for command_timeout
         ok, why = g.check_stamp(cmd.stamp_ns, now_ns, max_age_ns=max(

@@ -72,9 +72,8 @@ class PlantNode(NodeShell):
     def _on_command(self, topic: str, data: bytes, info: dict) -> None:
         """A serialized command: decoded and judged by the driver (never raises)."""
         ok, why = self.sim.message(topic, data, time.monotonic_ns(), info.get("source_timestamp"))
-        if why:                          # why: str of the guard's last rejection
-            self._warn(self.sim.input.guard.last_rejection.reason,
-                       f"effort command rejected: {why}")
+        if why:                          # a contract.Rejection: warnings throttled by its kind
+            self._warn(why.reason, f"effort command rejected: {why}")
         self._command_rate.count += ok
 
     def _publish_state(self, stamp_ns: int) -> None:

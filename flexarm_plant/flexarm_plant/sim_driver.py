@@ -171,8 +171,10 @@ class SimulatedDriver:
         self.tau_applied = tau
         return True
 
-    def message(self, topic: str, data: bytes, recv_ns: int, source_ns=None) -> tuple[bool, str]:
-        """A serialized command received at monotonic ``recv_ns``: (taken, why not)."""
+    def message(self, topic: str, data: bytes, recv_ns: int,
+                source_ns=None) -> tuple[bool, contract.Rejection | None]:
+        """A serialized command received at monotonic ``recv_ns``: (taken, the guard's
+        rejection or None)."""
         ok, why, stamp = self.input.take_message(topic, data, self.ticks.local(recv_ns),
                                                  source_ns, self.last_stamp)
         if ok and stamp is not None and self.realtime:

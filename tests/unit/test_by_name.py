@@ -43,7 +43,7 @@ def test_codec_select_uses_it():
 def test_command_guard_uses_it():
     from flexarm_plant.command_guard import CommandGuard
     g = CommandGuard(J, (30.0, 10.0), 10_000_000)
-    assert g.validate(("joint2", "joint1"), [2.0, 1.0]) == (True, "", [1.0, 2.0])
-    assert g.validate(("joint2", "joint1", "joint3"), [2.0, 1.0, 0.0])[1].startswith("names")
-    assert g.validate(("joint2", "joint1"), [2.0])[1].startswith("length")
+    assert g.validate(("joint2", "joint1"), [2.0, 1.0]) == (True, None, [1.0, 2.0])
+    assert g.validate(("joint2", "joint1", "joint3"), [2.0, 1.0, 0.0])[1].reason == "names"
+    assert g.validate(("joint2", "joint1"), [2.0])[1].reason == "length"
     assert np.isfinite(g.validate(J, [1.0, 2.0])[2]).all()

@@ -134,7 +134,7 @@ def test_the_plant_intake_counts_a_bad_feedback_command_once(change, reason):
     g = CommandGuard(JOINT_NAMES, (20.0, 10.0), 10_000_000, track_samples=True)
     inp = PlantInput(g, DriverTick((20.0, 10.0)), lockstep=False)
     ok, why, _ = inp.take_message("feedback_command", _bad(**change), 1_000_000)
-    assert not ok and why.startswith(reason), why
+    assert not ok and why.reason == reason, why
     assert {k: v for k, v in g.rejected.items() if v} == {reason: 1} and g.accepted == 0
 
 

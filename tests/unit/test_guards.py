@@ -36,7 +36,7 @@ def test_rejects_bad_commands_and_never_applies_them(names, effort, reason):
     g = guard()
     g.offer(J, [3.0, 4.0], 0, 0)
     ok, why = g.offer(names, effort, 1 * MS, 1 * MS)
-    assert not ok and why.startswith(reason) and g.rejected[reason] == 1
+    assert not ok and why.reason == reason and g.rejected[reason] == 1
     assert g.torque(2 * MS) == ([3.0, 4.0], True)      # the last good command stays
 
 
@@ -59,11 +59,11 @@ def test_the_plant_intake_counts_each_bad_command_once_with_the_guards_reason(lo
                                    lockstep=lockstep), lockstep=lockstep)
     offline = guard()
     for i, (names, effort, reason) in enumerate(BAD_COMMANDS):
-        assert offline.validate(names, effort)[1].startswith(reason)
+        assert offline.validate(names, effort)[1].reason == reason
         before = dict(g.rejected)
         ok, why, _ = inp.take_message("effort_command",
                                       cdr.encode_joint_state(i + 1, names, effort=effort), 5 * MS)
-        assert not ok and why.startswith(reason), (names, effort, why)
+        assert not ok and why.reason == reason, (names, effort, why)
         assert {k: g.rejected[k] - before[k] for k in g.rejected if g.rejected[k] != before[k]} \
             == {reason: 1}
     assert g.rejected == offline.rejected and g.accepted == 0

@@ -103,9 +103,11 @@ def test_the_guard_counts_the_kind_or_malformed(change, kind, name):
     ok, why = inp.take_feedback(bad(change), 1 * MS)
     counted = kind if kind.value in command_guard.REASONS else Reject.MALFORMED
     assert not ok and g.last_rejection.reason is counted
-    assert why == f"{counted.value}: {bad(change).check().detail}"
+    assert why is g.last_rejection
+    assert str(why) == f"{counted.value}: {bad(change).check().detail}"
     assert {k: v for k, v in g.rejected.items() if v} == {counted.value: 1}
-    assert g.counters()[f"rejected_{counted.value}"] == 1 and g.counters()["last_rejection"] == why
+    assert g.counters()[f"rejected_{counted.value}"] == 1
+    assert g.counters()["last_rejection"] == str(why)
 
 
 def test_a_message_the_codec_refuses_is_counted_by_its_kind():
@@ -115,7 +117,8 @@ def test_a_message_the_codec_refuses_is_counted_by_its_kind():
                        (cdr.encode_joint_state(MS, ("joint1", "joint1"), [], [], [0.0, 0.0]),
                         Reject.NAMES)):
         ok, why, _ = inp.take_message("effort_command", data, 2 * MS)
-        assert not ok and g.last_rejection.reason is kind and why.startswith(f"{kind.value}: ")
+        assert not ok and g.last_rejection.reason is kind
+        assert str(why).startswith(f"{kind.value}: ")
         assert g.rejected[kind.value] == 1
 
 
@@ -127,3 +130,83 @@ def test_counter_keys_are_the_kinds_strings():
     assert command_guard.REASONS == ("nonfinite", "length", "names", "stale", "malformed", "kind")
     assert {cdr.CdrError.reason, cdr.NamesError.reason, cdr.LengthError.reason} == \
         {Reject.MALFORMED, Reject.NAMES, Reject.LENGTH}
+
+
+# ------------------------------------------------------------------- the intake's rejections
+def effort_command(stamp_ns, effort, names=JOINTS) -> bytes:
+    return cdr.encode_joint_state(stamp_ns, names, effort=effort)
+
+
+def realtime_intake(accept="both") -> PlantInput:
+    """A real-time intake that has accepted a command answering 5 ms."""
+    inp = PlantInput(CommandGuard(JOINTS, (20.0, 20.0), 10 * MS),
+                     DriverTick((20.0, 20.0), accept=accept), lockstep=False)
+    if accept != "feedback":
+        assert inp.take_message("effort_command", effort_command(5 * MS, [1.0, 2.0]), 5 * MS)[0]
+    return inp
+
+
+INTAKE_CASES = [   # (topic, message, accept, kind, detail: the log line after "kind: ")
+    ("effort_command", effort_command(6 * MS, [1.0, np.nan]), "both", Reject.NONFINITE,
+     "effort[1] = nan"),
+    ("effort_command", effort_command(6 * MS, [1.0, 2.0, 3.0], ("joint1", "joint2", "joint3")),
+     "both", Reject.NAMES, "got ['joint1', 'joint2', 'joint3'], expected ['joint1', 'joint2']"),
+    ("effort_controller_commands", cdr.Float64ArrayCodec(3).encode([1.0, 2.0, 3.0]), "both",
+     Reject.LENGTH, "3 efforts for 2 joints"),
+    ("effort_command", effort_command(4 * MS, [1.0, 2.0]), "both", Reject.STALE,
+     "stamp 4000000 ns older than the last accepted 5000000 ns"),
+    ("effort_command", b"\x00\x01\x00\x00garbage", "both", Reject.MALFORMED, None),
+    ("effort_command", effort_command(6 * MS, [1.0, 2.0]), "feedback", Reject.KIND,
+     "effort commands are not accepted (accept = feedback)"),
+    ("feedback_command", cdr.encode_feedback(good(6 * MS)), "effort", Reject.KIND,
+     "feedback commands are not accepted (accept = effort)"),
+]
+
+
+@pytest.mark.parametrize("topic, data, accept, kind, detail", INTAKE_CASES,
+                         ids=[f"{c[3].value}-{c[0]}" for c in INTAKE_CASES])
+def test_the_intake_returns_each_kind_as_a_rejection_counted_once(topic, data, accept, kind,
+                                                                   detail):
+    """PlantInput.take_message (the plant node's path) hands back the guard's Rejection: its
+    kind, its detail and, as text, the line the node logs ("effort command rejected: kind:
+    detail") and /diagnostics' last_rejection; counted under rejected_<kind>, once."""
+    inp = realtime_intake(accept)
+    g = inp.guard
+    taken, why, _ = inp.take_message(topic, data, 6 * MS)
+    assert taken is False and isinstance(why, Rejection) and why is g.last_rejection
+    assert why.reason is kind and (detail is None or why.detail == detail), why
+    assert str(why) == f"{kind.value}: {why.detail}"
+    assert f"effort command rejected: {why}" == f"effort command rejected: {kind}: {why.detail}"
+    assert {k: v for k, v in g.rejected.items() if v} == {kind.value: 1}
+    counters = inp.counters(realtime=True)
+    assert counters[f"rejected_{kind.value}"] == counters["rejected_commands"] == 1
+    assert counters["last_rejection"] == str(why)
+
+
+def test_reject_returns_the_rejection_it_counts_and_keeps():
+    g = CommandGuard(JOINTS, (20.0, 20.0), 10 * MS)
+    assert g.counters()["last_rejection"] == "" and g.last_rejection is None
+    r = g.reject(Reject.MALFORMED, "cut after 3 bytes")
+    assert r == Rejection(Reject.MALFORMED, "cut after 3 bytes") and g.last_rejection is r
+    assert g.rejected["malformed"] == 1 and g.counters()["last_rejection"] == str(r) == \
+        "malformed: cut after 3 bytes"
+
+
+def test_a_command_ignored_but_not_rejected_has_no_rejection():
+    """Valid commands the intake does not take (lock-step: not the awaited stamp; real time: the
+    torque disabled) come back without a rejection and leave the last one as it was."""
+    g = CommandGuard(JOINTS, (20.0, 20.0), 10 * MS)
+    inp = PlantInput(g, DriverTick((20.0, 20.0), lockstep=True), lockstep=True)
+    inp.await_stamp(3 * MS)
+    assert inp.take_message("effort_command", effort_command(2 * MS, [1.0, 2.0]), 0) == \
+        (False, None, 2 * MS)
+    assert inp.take_message("effort_command", effort_command(3 * MS, [1.0, 2.0]), 0) == \
+        (True, None, 3 * MS)
+    assert g.last_rejection is None and g.rejected_total == 0 and inp.ignored == 1
+    inp = realtime_intake()
+    inp.take_message("effort_command", b"\x00", 6 * MS)
+    before = inp.guard.last_rejection
+    inp.set_active(False, 6 * MS)
+    assert inp.take_message("effort_command", effort_command(7 * MS, [1.0, 2.0]), 7 * MS) == \
+        (False, None, 7 * MS)
+    assert inp.guard.last_rejection is before and inp.ignored_inactive == 1

@@ -135,12 +135,12 @@ def test_lockstep_answer_is_the_command_of_the_awaited_stamp():
     inp = intake(lockstep=True)
     inp.await_stamp(3 * MS)
     assert inp.take_message("effort_command", cmd(2 * MS, [1.0, 1.0]), 0, 2000) == \
-        (False, "", 2 * MS)                                        # an earlier state's
+        (False, None, 2 * MS)                                        # an earlier state's
     assert inp.take_message("effort_command", cmd(3 * MS, [1.0, 50.0]), 0, 500)[0] is False
     assert inp.guard.rejected["stale"] == 1                        # published before we existed
     ok, why, _ = inp.take_message("effort_command", cmd(3 * MS, [2.0, 50.0], JOINT_NAMES[::-1]),
                                   0, 2000)
-    assert ok and why == ""
+    assert ok and why is None
     np.testing.assert_array_equal(inp.answer, [30.0, 2.0])         # by name, clamped
     assert not inp.take_message("effort_command", cmd(3 * MS, [9.0, 9.0]), 0, 2000)[0]
     assert not inp.take_feedback(fb(3 * MS), 0, 2000)[0]           # the other kind, later
@@ -148,7 +148,7 @@ def test_lockstep_answer_is_the_command_of_the_awaited_stamp():
     arr = cdr.Float64ArrayCodec(2).encode([1.0, 2.0])
     assert not inp.take_message("effort_controller_commands", arr, 0, 2000)[0]
     ok, why, _ = inp.take_message("effort_command", b"\x00\x01\x00\x00garbage", 0, 2000)
-    assert not ok and why.startswith("malformed")
+    assert not ok and why.reason == "malformed"
     c = inp.counters(realtime=False)
     assert c["ignored_commands"] == 4 and c["commands_received"] == 6
     assert c["rejected_malformed"] == 1
@@ -159,14 +159,14 @@ def test_accepted_kinds():
     inp = intake(lockstep=False, accept="effort")
     inp.guard.sample(5 * MS, 5 * MS)
     ok, why = inp.take_feedback(fb(5 * MS), 6 * MS)
-    assert not ok and why.startswith("kind") and inp.guard.rejected["kind"] == 1
+    assert not ok and why.reason == "kind" and inp.guard.rejected["kind"] == 1
     inp = intake(lockstep=False, accept="feedback")
     inp.guard.sample(5 * MS, 5 * MS)
     assert not inp.take(JOINT_NAMES, [1.0, 1.0], 5 * MS, 6 * MS)[0]
     assert inp.take_feedback(fb(5 * MS), 6 * MS)[0]
     bad = fb(5 * MS)
     bad.tau0[0] = np.nan
-    assert inp.take_feedback(bad, 6 * MS)[1].startswith("nonfinite")
+    assert inp.take_feedback(bad, 6 * MS)[1].reason == "nonfinite"
 
 
 def test_a_late_feedback_command_is_taken_while_it_could_be_held():
@@ -178,7 +178,7 @@ def test_a_late_feedback_command_is_taken_while_it_could_be_held():
     for k in (4, 5, 6):
         inp.guard.sample(k * MS, k * MS)
     ok, why = inp.take(JOINT_NAMES, [1.0, 1.0], 5 * MS, 20 * MS)
-    assert not ok and why.startswith("stale")
+    assert not ok and why.reason == "stale"
     assert inp.take_feedback(fb(5 * MS), 20 * MS)[0]
     assert not inp.take_feedback(fb(6 * MS), 27 * MS)[0]           # 21 ms: beyond the hold
     assert not inp.take_feedback(fb(4 * MS), 21 * MS)[0]           # older than the applied
