@@ -12,6 +12,7 @@ per second of ``SingleThreadedExecutor`` with the same messages, and it never ha
 """
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -423,12 +424,25 @@ class NodeShell:
 
 
 # ---------------------------------------------------------------------------- main
+PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
+
+
+def dds_environment(environ) -> None:
+    """The DDS settings of a flexarm node, unless the user set them: Fast DDS publishes from
+    the calling thread (SYNCHRONOUS). Its default hands every sample to the async writer
+    thread, which stays at normal scheduling (`NORMAL_THREADS`): in 1 kHz real-time runs at
+    load 6-7 the plant then got commands 184-228 ms after its state (p50, two runs) and lost
+    control, against 1.9-2.3 ms and tracking when published synchronously (README)."""
+    environ.setdefault(PUBLICATION_MODE_ENV, "SYNCHRONOUS")
+
+
 def run_main(node_name: str, make_and_run, args=None) -> int:
     """rclpy.init without rclpy's signal handlers (ours set `STOP`), build and run the node,
     shut down cleanly. ``make_and_run(args) -> exit code``; a `ParameterError` (or an
     rclpy parameter exception) becomes one line on stderr and exit code 2, SIGINT/SIGTERM
     exit code 0."""
     STOP.install()
+    dds_environment(os.environ)          # read by rmw_fastrtps at rclpy.init
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # e.g. malformed --ros-args

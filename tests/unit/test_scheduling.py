@@ -54,3 +54,15 @@ def test_the_async_writer_thread_stays_normal_the_others_get_fifo():
 
 def test_thread_name_of_a_thread_that_is_gone_is_empty():
     assert node_support.thread_name(2 ** 22 + 12345) == ""
+
+
+def test_nodes_publish_synchronously_unless_the_user_chose():
+    """The async writer thread stays at normal scheduling (above), so the nodes must not hand
+    their samples to it: rmw_fastrtps's publication mode defaults to SYNCHRONOUS in run_main."""
+    from flexarm_msgs_cfg.node_support import PUBLICATION_MODE_ENV, dds_environment
+    env = {}
+    dds_environment(env)
+    assert env == {PUBLICATION_MODE_ENV: "SYNCHRONOUS"}
+    env = {PUBLICATION_MODE_ENV: "ASYNCHRONOUS"}
+    dds_environment(env)
+    assert env[PUBLICATION_MODE_ENV] == "ASYNCHRONOUS"
