@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from flexarm_controller.estimator import Estimator, EstimatorError
 from flexarm_msgs_cfg.robot import RobotModel
 from flexarm_msgs_cfg.sensor_config import SensorConfig
 from flexarm_plant.sensors import SensorSample, SensorStream
@@ -48,7 +49,6 @@ class DriverEstimate:
         self.estimator = None
         if not self.exact:
             # the controller package's EKF core (ROS-free): what a real arm's driver would run
-            from flexarm_controller.estimator import Estimator
             self.estimator = Estimator(estimator_model, config, rate_hz, x_lin=x0)
         self._x0 = np.array(x0, float)
         self.x_hat = self._x0.copy()
@@ -86,7 +86,6 @@ class DriverEstimate:
             return samples
         for s in samples:
             self.estimator.add(s.stamp_ns, s.channels, s.values)
-        from flexarm_controller.estimator import EstimatorError
         c0 = time.perf_counter_ns()
         try:
             x_hat, _ = self.estimator.update(t_ns, tau_applied)
