@@ -170,14 +170,21 @@ class RobotModel:
     kernel: KernelModel = field(repr=False, compare=False)   # the arrays of the compiled kernels
 
     # ---- the readable numpy reference -------------------------------------------------------
+    def _delta_B(self, q: np.ndarray) -> np.ndarray:
+        """sum_k delta_k B_k: np.tensordot(q[2:], B, 1) written out as the one (1, 4) x (4, 36)
+        product tensordot computes (the same arithmetic, bit for bit, without its per-call
+        bookkeeping, a fifth of `forward_dynamics` inside solve_ivp in tests/unit/test_plant.py)."""
+        return np.dot(np.asarray(q[2:]).reshape(1, -1),
+                      self.B.reshape(len(self.B), -1)).reshape(N, N)
+
     def H(self, q: np.ndarray) -> np.ndarray:
         """Mass matrix H(q), appendix 6."""
-        return self.A0 + math.cos(q[1]) * self.A1 + math.sin(q[1]) * np.tensordot(q[2:], self.B, 1)
+        return self.A0 + math.cos(q[1]) * self.A1 + math.sin(q[1]) * self._delta_B(q)
 
     def dH(self, q: np.ndarray) -> np.ndarray:
         """T[k] = dH/dq_k, shape (6, 6, 6); H does not depend on theta1."""
         T = np.zeros((N, N, N))
-        T[1] = -math.sin(q[1]) * self.A1 + math.cos(q[1]) * np.tensordot(q[2:], self.B, 1)
+        T[1] = -math.sin(q[1]) * self.A1 + math.cos(q[1]) * self._delta_B(q)
         T[2:] = math.sin(q[1]) * self.B
         return T
 
@@ -214,9 +221,9 @@ class RobotModel:
 
     def forward_dynamics(self, q, q_dot, u) -> np.ndarray:
         """q'' from Gl. (2.11); raises if H is not positive definite."""
-        Hq = self.H(q)
+        L = np.linalg.cholesky(self.H(q))      # H = L L^T
         rhs = u - self.C(q, q_dot) @ q_dot - self.K_e * q - self.D * q_dot - self.g(q)
-        return np.linalg.solve(np.linalg.cholesky(Hq).T, np.linalg.solve(np.linalg.cholesky(Hq), rhs))
+        return np.linalg.solve(L.T, np.linalg.solve(L, rhs))
 
     def with_damping(self, structural_factor: float) -> "RobotModel":
         """The same arm with another structural damping factor (d_jj = factor * sqrt(k_jj))."""

@@ -141,15 +141,16 @@ def test_against_solve_ivp():
     x = np.concatenate([REST, np.zeros(6)])
     y = x.copy()
 
-    def rhs(t, z, tau):
-        return np.concatenate([z[6:], m.forward_dynamics(z[:6], z[6:], np.r_[tau, 0, 0, 0, 0])])
+    def rhs(t, z, u):
+        return np.concatenate([z[6:], m.forward_dynamics(z[:6], z[6:], u)])
 
     for k in range(200):
         t = k * period
         tau = np.array([3.0 * math.sin(2.0 * t) + 1.0, 0.8 * math.cos(5.0 * t)])
         x = plant.step(x, tau, period)
+        u = np.r_[tau, 0, 0, 0, 0]      # once per period, not at each of DOP853's ~150 calls
         sol = solve_ivp(rhs, (t, t + period), y, method="DOP853", rtol=1e-11, atol=1e-13,
-                        args=(tau,))
+                        args=(u,))
         y = sol.y[:, -1]
     assert np.abs(x[:6] - y[:6]).max() <= 1e-6
     assert abs(x[0] - REST[0]) > 0.1   # the arm did move
