@@ -3,7 +3,9 @@
 numba invalidates a cached function only when its own file changes, not when a function it calls
 (and inlines) in another file does, so a stale cache would silently run old physics. Every
 compiled module of flexarm uses this decorator, which points numba's cache at a directory named
-after a hash of all of those modules' sources: any edit gives a fresh cache.
+after a hash of all of those modules' sources: any edit gives a fresh cache. Inside it a
+function's entry is named by its package, not its file's path (`_PackageCacheLocator`): the
+source tree and the colcon install space share it.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import os
 from pathlib import Path
 
 import numba
+from numba.core import caching
 
 COMPILED_MODULES = ("flexarm_msgs_cfg.kernels", "flexarm_plant.plant", "flexarm_controller.law",
                     "flexarm_controller.trajectories", "flexarm_controller.feedback",
@@ -38,6 +41,37 @@ def _cache_dir() -> str:
 
 
 numba.config.CACHE_DIR = _cache_dir()
+
+
+_PACKAGES = ("flexarm_msgs_cfg", "flexarm_plant", "flexarm_controller", "flexarm_tools")
+
+
+class _PackageCacheLocator(caching.UserProvidedCacheLocator):
+    """Where numba caches a function of flexarm's packages: a directory named after its package
+    (``flexarm_tools.sim``) instead of the absolute directory of its file (numba's own
+    UserProvidedCacheLocator). So the source tree (pytest and the offline tools,
+    ``flexarm_use_sources``) and the colcon install space (the nodes, ops/warm_cache in
+    scripts/setup), two copies of the same files, share one compiled copy instead of each
+    compiling it: 43 s of CPU for the nodes' kernels alone (2026-12-16), spent twice by every
+    ``scripts/test --fast`` after an edit of a compiled module. Safe: the directory above it is
+    the hash of every compiled module's source (`_cache_dir`), and numba's stamp of a function's
+    file is the hash of its content, so a different file never loads another's code."""
+
+    def __init__(self, py_func, py_file):
+        super().__init__(py_func, py_file)
+        self._cache_path = os.path.join(numba.config.CACHE_DIR,
+                                        py_func.__module__.rpartition(".")[0] or "_")
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        if str(getattr(py_func, "__module__", "")).partition(".")[0] not in _PACKAGES:
+            return None                   # anything else (a test's own function): numba's
+        return super().from_function(py_func, py_file)
+
+
+if _PackageCacheLocator.__qualname__ not in [c.__qualname__ for c in
+                                              caching.CacheImpl._locator_classes]:
+    caching.CacheImpl._locator_classes.insert(0, _PackageCacheLocator)   # numba tries them in turn
 
 
 def njit(func):

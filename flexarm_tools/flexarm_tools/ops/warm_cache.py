@@ -3,8 +3,9 @@
 A node loads its compiled kernels from the cache at start-up (flexarm_msgs_cfg/jit.py); on a
 cold cache it compiles them first, which took 150 s and more for one controller on a slow,
 loaded 2-core machine (2026-12-16) — long enough for a test, or a user's launch file, to give
-up waiting for it to subscribe. numba keeps a cache entry per source file path, so this must run
-with the node processes' PYTHONPATH (the colcon install space), as scripts/setup runs it.
+up waiting for it to subscribe. The entries are keyed by package, not by file path
+(`flexarm_msgs_cfg.jit`), so what this compiles from the install space (scripts/setup) is what
+the nodes load and also what pytest and the offline tools load from the source tree.
 
 It goes through what the plant, controller and estimator nodes compile at start-up, without ROS:
 the plant's RK4 step, the controller's pre-flight check, supervisor, law (update) and feedback
