@@ -15,10 +15,12 @@ downstream re-parses a file. What the schema enforces:
 """
 from __future__ import annotations
 
+import copy
 import difflib
 import math
 import os
 import re
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -216,6 +218,13 @@ def find_config(name: str | os.PathLike, base: Path | None = None) -> Path:
                          f"{', '.join(str(c) for c in candidates)})")
 
 
+# Mappings parsed from files, by the files' bytes: the same content is parsed once per process
+# (PyYAML's pure-Python parser takes 16 ms for the robot file, which every scenario and model
+# load reads; the unit tests read it hundreds of times); each caller gets its own deep copy.
+_PARSED: OrderedDict = OrderedDict()
+_PARSED_MAX = 32
+
+
 def load_yaml(path: str | os.PathLike) -> dict:
     """Read a YAML mapping; a syntax error, binary bytes, an empty file or a non-mapping top
     level is one line naming the file."""
@@ -233,13 +242,20 @@ def load_yaml(path: str | os.PathLike) -> dict:
                              "UTF-8)") from None
     if "\x00" in text:
         raise ParameterError(f"{path.name}: not a YAML text file (contains NUL bytes)")
-    data = parse_yaml(text, path.name)
+    data = _PARSED.get(raw)
     if data is None:
-        raise ParameterError(f"{path.name}: empty file (expected a mapping)")
-    if not isinstance(data, dict):
-        raise ParameterError(f"{path.name}: top level must be a mapping, got "
-                             f"{type(data).__name__}")
-    return data
+        data = parse_yaml(text, path.name)
+        if data is None:
+            raise ParameterError(f"{path.name}: empty file (expected a mapping)")
+        if not isinstance(data, dict):
+            raise ParameterError(f"{path.name}: top level must be a mapping, got "
+                                 f"{type(data).__name__}")
+        _PARSED[raw] = data
+        if len(_PARSED) > _PARSED_MAX:
+            _PARSED.popitem(last=False)
+    else:
+        _PARSED.move_to_end(raw)
+    return copy.deepcopy(data)
 
 
 def plain(data: Any) -> Any:
