@@ -337,3 +337,20 @@ def test_docs_list_the_units():
     from flexarm_msgs_cfg.params import units_markdown
     doc = Path(__file__).resolve().parents[2] / "docs" / "parameters.md"
     assert units_markdown() in doc.read_text(encoding="utf-8")
+
+
+def test_a_file_read_again_gives_its_new_content_and_a_copy_of_its_own(tmp_path):
+    """load_yaml keeps what it parsed by the file's bytes: an edit of the same size within the
+    file system's timestamp granularity is still read anew; callers never share the mapping."""
+    from flexarm_msgs_cfg.params import load_yaml
+    p = tmp_path / "f.yaml"
+    p.write_text("a: {b: 1.5}\n")
+    first = load_yaml(p)
+    first["a"]["b"] = 9.0                                 # a caller changes its own copy
+    assert load_yaml(p)["a"]["b"] == 1.5
+    p.write_text("a: {b: 2.5}\n")                         # same size, at once
+    assert load_yaml(p)["a"]["b"] == 2.5
+    p.write_text("a: 1\na: 2\n")
+    for _ in range(2):                                    # an error is raised every time
+        with pytest.raises(ParameterError, match="duplicate key 'a'"):
+            load_yaml(p)
