@@ -1,6 +1,7 @@
 """The offline command path: seeded latency, the apply rule in the loop, plain effort against the
 feedback command over the delays of issue 8, multi-rate, the soft stop, the observer hook.
 Short runs of paper-3.2-sine at 1 kHz (`sampled`): long enough for the physics to show."""
+import functools
 import math
 
 import numpy as np
@@ -20,6 +21,21 @@ def scen(duration=1.5, **kw):
     return load_scenario("paper-3.2-sine").with_overrides(rate_hz=1000.0,
                                                           discretization="sampled",
                                                           duration=duration, **kw)
+
+
+@functools.lru_cache(maxsize=None)
+def undelayed_feedback(duration):
+    """The undelayed feedback loop several tests compare with: run once, only read."""
+    return run_command_path(scen(duration), CommandPath(command="feedback"))
+
+
+@functools.lru_cache(maxsize=None)
+def cut_to_zero():
+    """The old soft stop (hold 10 ms, then zero at once) after the controller falls silent at
+    1 s, both soft-stop cases compare with: run once, only read."""
+    return run_command_path(scen(1.8), CommandPath(
+        command="feedback", effort_limit=(20.0, 20.0), runaway_theta_error=10,
+        runaway_speed=1e3, hold_timeout=0.01, ramp_time=0.0, silence_after=1.0))
 
 
 def test_latency_draws_are_seeded_and_follow_the_model():
@@ -100,7 +116,7 @@ def test_delay_table_effort_runs_away_feedback_stays(name, latency):
 
 def test_feedback_with_small_delays_tracks_like_the_undelayed_loop():
     s = scen(1.0)
-    base = theta_error_last(run_command_path(s, CommandPath(command="feedback")).log, 0.3)
+    base = theta_error_last(undelayed_feedback(1.0).log, 0.3)
     for lat in (LATE, LatencyModel(5)):
         e = theta_error_last(run_command_path(s, CommandPath(command="feedback",
                                                              latency=lat)).log, 0.3)
@@ -120,7 +136,7 @@ def test_multirate_controller_uses_its_own_period(rate):
     # changes every tick (a zero-order hold of the effort would step once per answer)
     tau = res.log[200:400, 19]
     assert np.count_nonzero(np.diff(tau)) > 0.9 * len(tau)
-    ref = run_command_path(s, CommandPath(command="feedback")).log
+    ref = undelayed_feedback(1.0).log
     assert theta_error_last(res.log, 0.5) < 1.5 * theta_error_last(ref, 0.5)
 
 
@@ -158,9 +174,7 @@ def test_soft_stop_in_the_loop_bounds_the_torque_step(how):
     np.testing.assert_array_equal(tau[t > ramp_start + 0.5 + 1e-3], 0.0)
     assert np.abs(tau[(t > ramp_start - 0.05) & (t <= ramp_start)]).max() > 1.0  # held before
     assert res.driver["driver_state"] == "stopped"
-    cut = run_command_path(scen(1.8), CommandPath(
-        command="feedback", effort_limit=(20.0, 20.0), runaway_theta_error=10,
-        runaway_speed=1e3, hold_timeout=0.01, ramp_time=0.0, silence_after=1.0))
+    cut = cut_to_zero()
     cstep = np.abs(np.diff(cut.log[:, 19:21], axis=0)).max(axis=1)
     assert cstep[cut.log[1:, 0] > 1.0].max() > 10 * stop
 
