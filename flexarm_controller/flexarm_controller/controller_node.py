@@ -23,7 +23,7 @@ from flexarm_controller.preflight import node_verdict
 from flexarm_controller.trajectories import trajectory_from_spec
 from flexarm_msgs_cfg import cdr, contract
 from flexarm_msgs_cfg.contract import Reject
-from flexarm_msgs_cfg.node_support import (STOP, NodeShell, RateMeter, run_main,
+from flexarm_msgs_cfg.node_support import (STOP, NodeShell, RateMeter, ros_now_ns, run_main,
                                            scenario_from_parameters, set_active_service)
 
 MAX_WAIT_NS = 50_000_000
@@ -64,6 +64,7 @@ class ControllerNode(NodeShell):
         self.error = self.last_event = ""
         self._state_rate, self._command_rate = RateMeter(), RateMeter()
         self.clock = StallClock(MAX_LAG_NS)   # the receiver's clock (real time)
+        self._ros_clock = ros_now_ns(self.node)
         self._config = s.config_values(sc, mode, self.supervisor)
         self._diagnostics(force=True)   # (also imports the message types now)
 
@@ -117,7 +118,7 @@ class ControllerNode(NodeShell):
         self.zero_sent += 1
 
     def _ros_now(self):
-        return self.node.get_clock().now().nanoseconds if self.mode == "realtime" else None
+        return self._ros_clock() if self.mode == "realtime" else None
 
     def _emit(self, a) -> None:
         """Publish what `ControlStep` answered (None: nothing to do)."""

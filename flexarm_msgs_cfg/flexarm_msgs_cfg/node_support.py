@@ -21,6 +21,7 @@ from dataclasses import replace
 import numpy as np
 import rclpy
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.logging import LoggingSeverity as _SEVERITY
 from rclpy.signals import SignalHandlerOptions
 
 from . import contract
@@ -209,6 +210,51 @@ class WaitLoop:
             self.spin_once(left)
 
 
+# ---------------------------------------------------------------------------- logging
+class NodeLogger:
+    """A node's logger (``info``/``warning``/``error``/``debug``) that hands the line to rcutils
+    directly, with the caller taken from the frame. rclpy's `RcutilsLogger.log` finds its caller
+    with ``inspect.getframeinfo`` and ``os.path.realpath`` on every call, which read and stat
+    the source files: 1.7-2.5 ms per line measured at load 11 (20 us this way), so at 1 kHz one
+    warning cost two periods, and a stall's stop and resume lines lengthened the stall. The
+    output is the same: rcutils formats it, the node's severity threshold and /rosout apply."""
+
+    def __init__(self, logger):
+        self.logger = logger           # rclpy's, for what this does not wrap
+        self.name = logger.name
+        self._paths = {}               # co_filename -> absolute path (as rclpy writes it)
+
+    def _log(self, severity, text: str) -> None:
+        if not _rclpy.rclpy_logging_logger_is_enabled_for(self.name, severity):
+            return
+        caller = sys._getframe(2)      # the frame that called info/warning/error/debug
+        code = caller.f_code
+        path = self._paths.get(code.co_filename)
+        if path is None:
+            path = self._paths[code.co_filename] = os.path.abspath(code.co_filename)
+        _rclpy.rclpy_logging_rcutils_log(severity, self.name, str(text), code.co_name, path,
+                                         caller.f_lineno)
+
+    def debug(self, text: str) -> None:
+        self._log(_SEVERITY.DEBUG, text)
+
+    def info(self, text: str) -> None:
+        self._log(_SEVERITY.INFO, text)
+
+    def warning(self, text: str) -> None:
+        self._log(_SEVERITY.WARN, text)
+
+    def error(self, text: str) -> None:
+        self._log(_SEVERITY.ERROR, text)
+
+
+def ros_now_ns(node):
+    """``now() -> int``: the node's ROS clock in ns, without rclpy's `Time` object per call
+    (`Clock.now` builds one: ~10 % of the plant's tick at 1 kHz in a profile)."""
+    handle = node.get_clock().handle
+    return lambda: handle.get_now().nanoseconds
+
+
 # ---------------------------------------------------------------------------- activation
 def set_active_service(node, on_request):
     """The ``~/set_active`` service (std_srvs/srv/SetBool) of a flexarm node, served by
@@ -340,7 +386,7 @@ class NodeShell:
     def __init__(self, name: str, which: str, diag_period_ns: int = 1_000_000_000):
         from rclpy.node import Node
         self.node = Node(name)
-        self.log = self.node.get_logger()
+        self.log = NodeLogger(self.node.get_logger())
         self._warn = throttled_logger(self.log)
         self.params = NodeParameters(self.node, which)
         self.loop = WaitLoop(self.node)

@@ -21,7 +21,7 @@ import sys
 import time
 
 from flexarm_msgs_cfg import cdr, contract, markers
-from flexarm_msgs_cfg.node_support import (STOP, NodeShell, RateMeter, run_main,
+from flexarm_msgs_cfg.node_support import (STOP, NodeShell, RateMeter, ros_now_ns, run_main,
                                            scenario_from_parameters, set_active_service)
 from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES, N
 from flexarm_plant.sim_driver import PlantSettings, SimulatedDriver
@@ -137,10 +137,10 @@ class PlantNode(NodeShell):
         self._diagnostics(level=1, message="waiting for a command")
 
     def run_realtime(self) -> None:
-        sim, ros_clock = self.sim, self.node.get_clock()
+        sim = self.sim
         sim.ticks.base_ns = time.monotonic_ns()   # tick k at base + k * period (monotonic)
         sim.k = run_ticks(sim.ticks, sim.nsteps, sleep_until=self.loop.sleep_until,
-                          mono=time.monotonic_ns, ros_now=lambda: ros_clock.now().nanoseconds,
+                          mono=time.monotonic_ns, ros_now=ros_now_ns(self.node),
                           advance=self.sim.advance, sample=self._sample,
                           stopped=lambda: STOP.stopped, work=sim.work)
 
