@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import subprocess
@@ -84,6 +85,18 @@ COMMAND_TOPICS = ("/" + contract.EFFORT_COMMAND, "/" + contract.EFFORT_CONTROLLE
 ESTIMATOR_NODE = contract.ESTIMATOR_NODE
 ESTIMATE_TOPICS = ("/" + contract.ESTIMATE_JOINT_STATES, "/" + contract.ESTIMATE_ELASTIC_STATES)
 ERROR_RATIO_TARGET = 2.0       # issue 8: theta error RMS <= 2 x the lock-step run's
+# The controller's default rate at most this (the driver keeps --rate): at 1 kHz each Python
+# node needs 0.9-1.0 of a core (measured: /proc CPU time, perf: ~55 % Python, ~16 % Fast DDS),
+# so on 2 cores the real-time threads use up the kernel's RT budget (95 % per second) and stall
+# up to 50 ms about once a second ("stopped (stale)" 601 times in a 600 s soak, control lost
+# after 25-29 s with and without --load); at 500 Hz the controller needs half of that.
+CONTROLLER_RATE_MAX = 500.0
+
+
+def default_controller_rate(rate: float) -> float:
+    """The highest rate <= CONTROLLER_RATE_MAX that is a whole number of driver periods (the
+    driver's ``rate`` itself when it is no higher)."""
+    return rate / math.ceil(rate / CONTROLLER_RATE_MAX - 1e-9)
 START_TIMEOUT = 180.0
 
 
@@ -550,17 +563,32 @@ def theta_error_rms(mcap: Path, warmup_s: float) -> tuple[float, int]:
 
 
 def lockstep_theta_error_rms(scenario: str, rate: float, discretization: str, duration: float,
-                             warmup_s: float, sensors: str | None = None) -> float:
+                             warmup_s: float, sensors: str | None = None,
+                             controller_rate: float | None = None,
+                             command: str = "feedback") -> float:
     """The same of the lock-step run at the plant's rate (the offline simulator, which
     lock-step equals to the bit); with ``sensors`` the lock-step run on estimates (the offline
     loop on that sensor file's estimates, `observed_loop.simulate_observed`, which lock-step
-    through the estimator node equals, tests/ros/test_estimator_node.py)."""
+    through the estimator node equals, tests/ros/test_estimator_node.py). With a
+    ``controller_rate`` below ``rate`` (multi-rate): the same loop without latency, the
+    offline command path (each answer acts from the tick of its sample on, as in lock-step;
+    ``command`` as sent), its error taken at the controller's samples, where the real-time
+    run's is (desired_state has their stamps)."""
     import numpy as np
     from flexarm_msgs_cfg.scenario import load_scenario
     from flexarm_tools.sim.simulation import COL, simulate
     scen = load_scenario(scenario).with_overrides(duration=duration, rate_hz=rate,
                                                   discretization=discretization)
-    if sensors:
+    every = 1
+    if controller_rate and controller_rate < rate and not sensors:
+        from flexarm_tools.sim.command_path import CommandPath, rates, run_command_path
+        path = CommandPath(command=command, controller_rate_hz=controller_rate)
+        every = rates(scen, path)[2]
+        res = run_command_path(scen, path)
+        if res.error:
+            raise RuntimeError(f"the multi-rate reference run: {res.error}")
+        log = res.log
+    elif sensors:
         from flexarm_tools.sim.observed_loop import simulate_observed
         from flexarm_tools.sim.observer import make_observer
         res = simulate_observed(scen, make_observer(sensors, scen))
@@ -570,6 +598,7 @@ def lockstep_theta_error_rms(scenario: str, rate: float, discretization: str, du
     else:
         log = simulate(scen).log
     keep = log[:, COL["t"]] >= warmup_s
+    keep &= np.arange(len(log)) % every == 0
     err = log[keep][:, [COL["theta1"], COL["theta2"]]] - \
         log[keep][:, [COL["theta_d1"], COL["theta_d2"]]]
     return float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))) if len(err) else float("nan")
@@ -645,8 +674,9 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
     plant_p, ctrl_p = dict(node_params or {}), dict(node_params or {})
     if command == "effort":
         plant_p["accept"], ctrl_p["feedback_command"] = "effort", False
-    if controller_rate:
-        ctrl_p["rate"] = float(controller_rate)
+    controller_rate = float(controller_rate or default_controller_rate(rate))
+    if controller_rate != rate:
+        ctrl_p["rate"] = controller_rate
     est_p = {k: v for k, v in (node_params or {}).items() if k == "sched_priority"}
     rig = Rig(out, domain_id, scenario, rate, discretization, duration,
               plant=plant_p, controller=ctrl_p, sensors=sensors, estimator=est_p)
@@ -733,15 +763,24 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
     err_rt, n_err = theta_error_rms(rig.mcap, warmup) if not mcap_error else (float("nan"), 0)
     try:
         err_ls = lockstep_theta_error_rms(scenario, rate, discretization, duration, warmup,
-                                          sensors)
+                                          sensors, controller_rate, command)
         err_true = lockstep_theta_error_rms(scenario, rate, discretization, duration,
                                             warmup) if sensors else err_ls
+        err_single = lockstep_theta_error_rms(scenario, rate, discretization, duration,
+                                              warmup, sensors) \
+            if controller_rate < rate else err_ls
     except Exception as exc:     # a reference that cannot run is reported, not a crash
-        err_ls = err_true = float("nan")
+        err_ls = err_true = err_single = float("nan")
         error = error or f"lock-step reference: {exc!r}"
     ratio = err_rt / err_ls if err_ls > 0 else float("nan")
     theta_error = {"rms_rad": err_rt, "samples": n_err, "lockstep_rms_rad": err_ls,
                    "ratio": ratio, "target_ratio": ERROR_RATIO_TARGET}
+    if controller_rate < rate and not sensors:   # multi-rate: also the driver's rate
+        theta_error.update(reference=f"the same loop offline without latency (controller "
+                                     f"{controller_rate:g} Hz, driver {rate:g} Hz)",
+                           single_rate_lockstep_rms_rad=err_single,
+                           single_rate_ratio=err_rt / err_single if err_single > 0
+                           else float("nan"))
     estimator = None
     if sensors:
         theta_error["lockstep_true_state_rms_rad"] = err_true
@@ -769,7 +808,7 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
         "controller": {k: ctrl_stats.get(k) for k in keys_c},
         "control": control, "theta_error": theta_error,
         "load": {"busy_processes": len(busy), "exit_codes": load_codes},
-        "command": command, "controller_rate_hz": controller_rate or rate,
+        "command": command, "controller_rate_hz": controller_rate,
         "exit_codes": codes, "tracebacks": tracebacks, "error": error, "ok": ok,
         "issue8": issue8, **({"estimator": estimator} if sensors else {}),
     }
@@ -792,7 +831,10 @@ def main(argv=None) -> int:
                     help="one busy process per core for the whole run (started and stopped by "
                          "the soak)")
     ap.add_argument("--controller-rate", type=float, default=None,
-                    help="Hz of the controller, below --rate (multi-rate; default: --rate)")
+                    help="Hz of the controller, at most --rate (multi-rate; default: the "
+                         f"highest rate <= {CONTROLLER_RATE_MAX:g} Hz that divides --rate, "
+                         "500 Hz for the 1 kHz driver: a 1 kHz Python controller and plant "
+                         "use up 2 cores)")
     ap.add_argument("--command", choices=("feedback", "effort"), default="feedback",
                     help="feedback: the plant takes the controller's feedback command "
                          "(default); effort: plain effort commands only")
@@ -804,6 +846,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not args.duration > 0 or not args.rate > 0:
         ap.error("--duration and --rate must be > 0")
+    if args.controller_rate is not None:
+        from flexarm_msgs_cfg.contract import period_ns
+        c = args.controller_rate
+        if not (math.isfinite(c) and 0 < c <= args.rate) or \
+                period_ns(c) % period_ns(args.rate):
+            print(f"soak: --controller-rate {c:g}: must be a whole number of --rate periods "
+                  f"(at most --rate {args.rate:g} Hz)", file=sys.stderr)
+            return 2
     from flexarm_msgs_cfg.params import ParameterError
     from flexarm_msgs_cfg.scenario import load_scenario
     try:   # the file and the overrides, once, before three nodes start (each would refuse them)
@@ -848,6 +898,13 @@ def verdict(s: dict) -> str:
         else ", no load"
     head = (f"soak: control kept for {c['kept_s']:g} of {c['duration_s']:g} s" if c["kept"]
             else f"soak: control LOST after {c['kept_s']:g} s ({c['lost_because']})")
+    rates = (f"driver {s['rate_hz']:g} Hz, controller {s['controller_rate_hz']:g} Hz" if
+             s["controller_rate_hz"] != s["rate_hz"] else f"{s['rate_hz']:g} Hz")
+    head += f" ({rates})"
+    single = ""
+    if "single_rate_ratio" in e:
+        single = (f"; {e['single_rate_ratio']:.2f} x the lock-step run at {s['rate_hz']:g} Hz "
+                  f"({e['single_rate_lockstep_rms_rad']:.3g})")
     est = s.get("estimator")
     on = ""
     if est is not None:
@@ -855,8 +912,9 @@ def verdict(s: dict) -> str:
               f"{est.get('rows')} rows with an estimate" if "rows" in est else
               f"; on estimates ({est['sensors']}): {est.get('error')}")
     return (f"{head}{load}{on}; theta error RMS {e['rms_rad']:.3g} rad = {e['ratio']:.2f} x "
-            f"lock-step{' on estimates' if est is not None else ''} "
-            f"({e['lockstep_rms_rad']:.3g}; target <= {e['target_ratio']:g}); "
+            f"{'the same loop offline' if single else 'lock-step'}"
+            f"{' on estimates' if est is not None else ''} "
+            f"({e['lockstep_rms_rad']:.3g}; target <= {e['target_ratio']:g}){single}; "
             f"{s['lost']} messages lost; issue 8 target "
             f"{'MET' if s['issue8'] else 'NOT met'}")
 
