@@ -72,6 +72,12 @@ CASES = [
      ["nope.yaml", "not found"]),
     ("soak-rate-not-whole-ns", "soak", ["--rate", "3000", "--duration", "5"],
      ["--rate", "3000", "whole number of nanoseconds"]),
+    ("soak-controller-rate-not-a-divisor", "soak",
+     ["--controller-rate", "300", "--duration", "5"],
+     ["--controller-rate 300", "whole number of --rate periods"]),
+    ("soak-controller-rate-above-rate", "soak",
+     ["--rate", "250", "--controller-rate", "500", "--duration", "5"],
+     ["--controller-rate 500", "at most --rate 250"]),
     # the sensor file, refused before any node starts (as scripts/run --sensors)
     ("soak-sensors-missing", "soak", ["--sensors", "{tmp}/nope.yaml", "--duration", "5"],
      ["nope.yaml", "not found"]),
