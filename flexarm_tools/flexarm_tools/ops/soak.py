@@ -761,6 +761,8 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
     control = {"kept": kept, "kept_s": round(sim_s if kept else (lost_at or 0.0), 1),
                "duration_s": duration, "latched_stops": latched, "lost_because": lost_why}
     err_rt, n_err = theta_error_rms(rig.mcap, warmup) if not mcap_error else (float("nan"), 0)
+    say(f"the reference: the same loop offline ({duration:g} s of simulated time; a multi-rate "
+        "loop takes minutes, it runs tick by tick in Python)")
     try:
         err_ls = lockstep_theta_error_rms(scenario, rate, discretization, duration, warmup,
                                           sensors, controller_rate, command)
