@@ -6,7 +6,9 @@
                  [--discretization sampled] [--out DIR] [--domain-id N] [--json PATH]
 
 ``scripts/soak --duration 600 --load`` is the figure of issue 8 (real time that keeps the arm
-under control): 1 kHz, recording, one busy process per core the whole run.
+under control): the driver (plant) at 1 kHz, the controller at 500 Hz (`CONTROLLER_RATE_MAX`:
+a 1 kHz Python controller and plant use up 2 cores), recording, one busy process per core the
+whole run.
 
 Starts, from the colcon install space, the recorder (flexarm_tools recorder_node, DIR/run.mcap),
 the controller and the plant (``mode: realtime``), each its own process, in a ROS domain of the
@@ -31,7 +33,10 @@ SIGINT, the recording is read back (`recording.reader`) and one JSON summary is 
                   1 s resolution); latched_stops
   theta_error     RMS over [warm-up, end] of |theta - theta_d| (rad, joint_states against
                   desired_state of the same stamp, from the recording), the same of the lock-step
-                  run (the offline simulator: lock-step equals it to the bit) and their ratio
+                  run (the offline simulator: lock-step equals it to the bit) and their ratio;
+                  multi-rate: of the same loop offline without latency (the command path,
+                  controller at its rate), and single_rate_*: against the lock-step run at the
+                  driver's rate
   load            --load: the busy processes (one per core, started and stopped by the soak)
   exit_codes      every process (0 = clean stop)
   ok              no message lost, every process stopped cleanly, the plant completed
