@@ -36,6 +36,7 @@ and scripts/replay say so). A full disk (any failed write): one line, exit code 
 keeps every chunk finished before. Bad input (an option, parameter or file): one line, exit 2.
 """
 
+import os
 import signal
 import sys
 import time
@@ -174,6 +175,8 @@ def main(argv: Sequence[str] = None) -> int:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
+    from flexarm_msgs_cfg.node_support import dds_environment
+    dds_environment(os.environ)     # the nodes' DDS settings (their transport) for the recorder too
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     try:
         recorder = Recorder(options)

@@ -1,0 +1,30 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!--
+  The flexarm nodes' Fast DDS profile (node_support.dds_environment points
+  FASTRTPS_DEFAULT_PROFILES_FILE here unless the user set that variable; the user's file wins).
+
+  User data over UDPv4 on 127.0.0.1 only, never over shared memory. rmw_fastrtps (Jazzy) under
+  ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST registers a shared-memory and a UDPv4 transport itself
+  and leaves the default unicast locators to this profile; given none, every transport creates
+  one, so readers announced a shared-memory port. Fast DDS 2.14.5's shared-memory transport can
+  lose a controller restarted after SIGKILL: the new participant takes the dead one's id, so its
+  port, re-creates the port segment, and the plant keeps writing into its old mapping; or the
+  plant, at SCHED_FIFO, finds the starting controller's port unresponsive for 1 s and re-creates
+  the live port (docs/nodes.md, "Transport"). With this locator the nodes open no
+  shared-memory port, and discovery (metatraffic) is UDP on loopback as before.
+-->
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <participant profile_name="flexarm_nodes" is_default_profile="true">
+      <rtps>
+        <defaultUnicastLocatorList>
+          <locator>
+            <udpv4>
+              <address>127.0.0.1</address>
+            </udpv4>
+          </locator>
+        </defaultUnicastLocatorList>
+      </rtps>
+    </participant>
+  </profiles>
+</dds>
