@@ -39,6 +39,12 @@ DOMAIN_MIN, DOMAIN_MAX = 1, 80
 _N_DOMAINS = DOMAIN_MAX - DOMAIN_MIN + 1
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# the test process's own participants (probes) get the nodes' DDS settings, their transport
+# included (no shared-memory port; docs/nodes.md "Transport"), before the first one exists:
+# Fast DDS reads its profile once per process
+from flexarm_msgs_cfg.dds_env import dds_environment  # noqa: E402
+
+dds_environment(os.environ)
 
 # The rate (Hz) of the real-time tests' loop (plant, controller, recorder and the test's probe on
 # one machine). 250 Hz: what a shared 2-core machine serves the Python nodes with few late

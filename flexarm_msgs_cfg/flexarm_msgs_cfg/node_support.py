@@ -25,6 +25,8 @@ from rclpy.logging import LoggingSeverity as _SEVERITY
 from rclpy.signals import SignalHandlerOptions
 
 from . import contract
+from .dds_env import (CWD_PROFILE, DDS_PROFILE, PROFILES_ENV,  # noqa: F401 (re-exported)
+                      PUBLICATION_MODE_ENV, dds_environment)
 from .params import ParameterError
 from .scenario import Scenario, load_scenario
 
@@ -470,31 +472,7 @@ class NodeShell:
 
 
 # ---------------------------------------------------------------------------- main
-PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
-PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"       # read by Fast DDS 2.14 at the first participant
-# the nodes' profile: user data over UDPv4 on 127.0.0.1, no shared-memory port (config/ and
-# share/flexarm_msgs_cfg/config/)
-DDS_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "config",
-                           "fastdds_profile.xml")
-# the profile Fast DDS loads from the working directory when PROFILES_ENV is unset: the user's too
-CWD_PROFILE = "DEFAULT_FASTRTPS_PROFILES.xml"
-
-
-def dds_environment(environ, cwd: str = ".") -> None:
-    """The DDS settings of a flexarm node, unless the user set them:
-
-    - Fast DDS publishes from the calling thread (SYNCHRONOUS). Its default hands every sample
-      to the async writer thread, which stays at normal scheduling (`NORMAL_THREADS`): in 1 kHz
-      real-time runs at load 6-7 the plant then got commands 184-228 ms after its state (p50,
-      two runs) and lost control, against 1.9-2.3 ms and tracking when published synchronously.
-    - Fast DDS loads `DDS_PROFILE`: user data over UDPv4 on loopback, not shared memory, whose
-      ports in Fast DDS 2.14.5 a controller restarted after SIGKILL into a running plant could
-      lose for good (the plant writing into a replaced port segment; README, docs/nodes.md
-      "Transport"). A user's own profile wins: `PROFILES_ENV` set (not empty; Fast DDS cannot
-      load an empty name) or a `CWD_PROFILE` in ``cwd``, which Fast DDS loads by itself."""
-    environ.setdefault(PUBLICATION_MODE_ENV, "SYNCHRONOUS")
-    if not environ.get(PROFILES_ENV) and not os.path.isfile(os.path.join(cwd, CWD_PROFILE)):
-        environ[PROFILES_ENV] = DDS_PROFILE
+# the nodes' DDS settings live in dds_env (no rclpy import there: conftest, tools use it too)
 
 
 def run_main(node_name: str, make_and_run, args=None) -> int:

@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 
 from flexarm_msgs_cfg import cdr, contract, node_support
+from flexarm_msgs_cfg.scenario import load_scenario
 from flexarm_tools.ops.soak import Rig
 
 from conftest import RT_RATE, rt_samples
@@ -47,6 +48,20 @@ COMPILE_WAIT = 600.0                     # the first start with a cold numba cac
 # the newest samples whenever it runs
 PROBE_DEPTH = rt_samples(1.0)
 PLANT, CTRL = contract.PLANT_NODE, contract.CONTROLLER_NODE
+SCENARIO = "paper-3.1-sine"
+TRACK_TOL = 0.1                          # rad: theta within it of theta_d (the sine's 10 deg)
+
+
+def settle_s(scenario) -> float:
+    """Seconds after the plant obeys a restarted controller until theta must follow theta_d
+    within TRACK_TOL / 2. Between two controllers the plant ramps the torque to zero and the arm
+    swings freely about the offset, within its amplitude (about the sine's), while theta_d goes
+    on: an initial error up to twice the amplitude. On the sliding surface of law 3.1,
+    s = q~' + Lambda q~ = 0 (3.50), it decays as exp(-Lambda t) (measured here: 0.117 -> 0.073 rad
+    in 0.5 s, 1.5 s after the plant obeyed: the rate Lambda_theta = 1/s)."""
+    lam = min(scenario.controller.Lambda[:2])
+    worst = 2.0 * max(scenario.trajectory.amplitude)
+    return float(np.log(worst / (TRACK_TOL / 2)) / lam)
 
 
 @pytest.fixture(scope="module")
@@ -58,23 +73,57 @@ def installed(repo_root):
 
 @pytest.fixture
 def users_transport(monkeypatch):
-    """No transport setting in the environment: what a user's shell has."""
-    monkeypatch.delenv("FASTDDS_BUILTIN_TRANSPORTS", raising=False)
+    """No transport setting in the environment: what a user's shell has (the nodes then load
+    their own profile, node_support.dds_environment)."""
+    for var in ("FASTDDS_BUILTIN_TRANSPORTS", node_support.PROFILES_ENV):
+        monkeypatch.delenv(var, raising=False)
 
 
-def test_shared_memory_is_what_the_nodes_use(users_transport, tmp_path):
-    """The transport of the restart test is the default one, shared memory included: a
-    participant under LOCALHOST discovery maps Fast DDS's shared-memory ports (and does so even
-    with FASTDDS_BUILTIN_TRANSPORTS=UDPv4, which rmw_fastrtps overrides there)."""
-    code = ("import rclpy, time; rclpy.init(); n = rclpy.create_node('shm_probe'); "
-            "time.sleep(0.5); print(sum('/dev/shm/fastrtps_port' in l "
-            "for l in open('/proc/self/maps')))")
-    for extra in ({}, {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}):
-        env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", **extra}
-        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                           text=True, timeout=120)
+# a participant's own Fast DDS shared-memory ports: the fastrtps_port<N> segments it maps whose
+# N is one of its own UDP ports (Fast DDS numbers a participant's shared-memory ports like its
+# UDP ones; the ports of peers it writes to are mapped too, and are not its own)
+OWN_PORTS = r"""
+import os, re, sys, time
+if sys.argv[1] == "nodes":
+    from flexarm_msgs_cfg.node_support import dds_environment
+    dds_environment(os.environ)
+import rclpy
+rclpy.init()
+node = rclpy.create_node("shm_probe")
+time.sleep(0.5)
+inodes = set()
+for fd in os.listdir("/proc/self/fd"):
+    try:
+        m = re.fullmatch(r"socket:\[(\d+)\]", os.readlink(f"/proc/self/fd/{fd}"))
+    except OSError:
+        continue
+    if m:
+        inodes.add(m.group(1))
+udp = {int(f[1].rsplit(":", 1)[1], 16) for f in
+       (line.split() for line in open("/proc/net/udp").readlines()[1:]) if f[9] in inodes}
+shm = {int(line.split("/dev/shm/fastrtps_port")[1].split()[0]) for line in open("/proc/self/maps")
+       if "/dev/shm/fastrtps_port" in line}
+print(len(udp), len(shm & udp))
+"""
+
+
+def test_the_nodes_open_no_shared_memory_port(users_transport, tmp_path):
+    """With the nodes' environment (their profile: user data over UDPv4 on 127.0.0.1) a
+    participant opens no shared-memory port of its own, where a plain rclpy participant under
+    LOCALHOST discovery does (rmw_fastrtps registers shared memory + UDPv4 itself; Fast DDS
+    2.14.5 then creates a shared-memory port for user data, the transport a restarted controller
+    was lost on; docs/nodes.md, "Transport")."""
+    own = {}
+    for kind in ("plain", "nodes"):
+        r = subprocess.run([sys.executable, "-c", OWN_PORTS, kind], cwd=tmp_path,
+                           env={**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"},
+                           capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
-        assert int(r.stdout.split()[-1]) >= 1, (extra, r.stdout)
+        udp, shm = map(int, r.stdout.split()[-2:])
+        assert udp >= 2, (kind, r.stdout)          # discovery and user data on UDP
+        own[kind] = shm
+    assert own["plain"] >= 1, own
+    assert own["nodes"] == 0, own
 
 
 def plant_counter(rig, key) -> int:
@@ -194,7 +243,8 @@ class Decoded:
     "fixed yet"))
 def test_controller_restarted_20_times_into_a_running_plant(installed, users_transport,
                                                             ros_domain_id, tmp_path):
-    rig = Rig(tmp_path, ros_domain_id, scenario="paper-3.1-sine", duration=3600.0, rate=RT_RATE,
+    settle = settle_s(load_scenario(SCENARIO))
+    rig = Rig(tmp_path, ros_domain_id, scenario=SCENARIO, duration=3600.0, rate=RT_RATE,
               plant={**SCHED, "min_subscribers": 0}, controller=SCHED)
     fifo = []
     try:
@@ -235,8 +285,13 @@ def test_controller_restarted_20_times_into_a_running_plant(installed, users_tra
                                      f"{snapshot(rig, plant, ctrl)}; controller "
                                      f"log:\n{ctrl.text()[-3000:]}") from None
             # the commands reach the arm: nonzero torque in joint_states, theta follows the
-            # new controller's theta_d (its trajectory restarts at its first state), judged on
-            # half a second of samples of both streams received after the plant was seen obeying
+            # new controller's theta_d, judged on half a second of samples of both streams
+            # received once the error of the restart has had time to decay (settle_s)
+            try:
+                rig.probe.spin_until(lambda: not (ctrl.alive() and plant.alive()), settle)
+            except TimeoutError:
+                pass                                      # both ran through it: go on
+            assert ctrl.alive() and plant.alive(), f"{i}: {ctrl.text()[-3000:]}"
             t_obeying = time.time_ns()
             states, desired = Decoded(js, t_obeying), Decoded(des, t_obeying)
             try:
@@ -254,10 +309,17 @@ def test_controller_restarted_20_times_into_a_running_plant(installed, users_tra
             efforts = np.array([states.by_stamp[s].effort for s in common])
             assert np.mean(np.abs(efforts).max(axis=1) > 0) > 0.9, \
                 f"{i}: {snapshot(rig, plant, ctrl)}"
-            err = max(np.abs(np.asarray(states.by_stamp[s].position)
-                             - np.asarray(desired.by_stamp[s].position)[:2]).max()
-                      for s in common)
-            assert err < 0.1, f"{i}: {err} rad; {snapshot(rig, plant, ctrl)}"   # 10 deg sine
+            errs = np.array([np.abs(np.asarray(states.by_stamp[s].position)
+                                    - np.asarray(desired.by_stamp[s].position)[:2]).max()
+                             for s in common])
+            err = float(errs.max())
+            # a failure says whether the error was still settling (falling across the window)
+            # or the loop was degraded throughout, and what the controller logged
+            assert err < TRACK_TOL, (f"{i}: {err} rad; |theta - theta_d| across the window "
+                               f"{np.round(errs[::max(1, len(errs) // 10)], 3).tolist()}; "
+                               f"{timeline(rig, js, des, t_start)}; "
+                               f"{snapshot(rig, plant, ctrl)}; controller "
+                               f"log:\n{ctrl.text()[-3000:]}")
             report.append(round(took, 1))
             errors.append(round(float(err), 3))
             print(f"restart {i}: {took:.1f} s; {timeline(rig, js, des, t_start)}; "

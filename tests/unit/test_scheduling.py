@@ -61,8 +61,8 @@ def test_nodes_publish_synchronously_unless_the_user_chose():
     their samples to it: rmw_fastrtps's publication mode defaults to SYNCHRONOUS in run_main."""
     from flexarm_msgs_cfg.node_support import PUBLICATION_MODE_ENV, dds_environment
     env = {}
-    dds_environment(env)
-    assert env == {PUBLICATION_MODE_ENV: "SYNCHRONOUS"}
+    dds_environment(env)                 # also selects the nodes' profile (test_dds_profile.py)
+    assert env[PUBLICATION_MODE_ENV] == "SYNCHRONOUS"
     env = {PUBLICATION_MODE_ENV: "ASYNCHRONOUS"}
     dds_environment(env)
     assert env[PUBLICATION_MODE_ENV] == "ASYNCHRONOUS"

@@ -187,8 +187,10 @@ class Logger:
         import rclpy.signals
         from rclpy.node import Node
         from flexarm_msgs_cfg.node_support import WaitLoop
+        from flexarm_msgs_cfg.dds_env import dds_environment
         self.rclpy = rclpy
         self.context = rclpy.Context()
+        dds_environment(os.environ)     # the nodes' transport for this reader too (docs/nodes.md)
         rclpy.init(args=[], context=self.context, domain_id=domain_id,
                    signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         self.node = Node("flexarm_run_logger", context=self.context,

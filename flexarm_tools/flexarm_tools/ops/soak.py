@@ -230,8 +230,12 @@ class Probe:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from flexarm_msgs_cfg.node_support import WaitLoop
+        from flexarm_msgs_cfg.dds_env import dds_environment
         self.rclpy = rclpy
         self.ctx = rclpy.Context()
+        # the nodes' transport (no shared-memory port the nodes could lose; docs/nodes.md);
+        # takes effect if this is the process's first participant
+        dds_environment(os.environ)
         rclpy.init(args=[], context=self.ctx, domain_id=domain_id,
                    signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         self.node = Node(name, context=self.ctx, start_parameter_services=False,

@@ -49,6 +49,8 @@ from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReli
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
+from flexarm_msgs_cfg.dds_env import dds_environment
+
 from flexarm_tools.recording.recorded_topics import (TopicPlan, has_leading_stamp,
                                                      message_class, topic_specs)
 from flexarm_tools.recording.recorder import (EXIT_BAD_INPUT, EXIT_WRITE_FAILED, NAME,
@@ -175,7 +177,6 @@ def main(argv: Sequence[str] = None) -> int:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
-    from flexarm_msgs_cfg.node_support import dds_environment
     dds_environment(os.environ)     # the nodes' DDS settings (their transport) for the recorder too
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     try:
