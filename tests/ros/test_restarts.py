@@ -13,10 +13,15 @@ The probe measures without disturbing or being starved: a first start of the con
 the plant fills the install space's numba cache (a cold compile took over 90 s here), its
 readers are best effort with a bounded history and its DDS threads run SCHED_FIFO one below the
 nodes (a reliable probe in the normal-priority test process stalled for good under load), and
-tracking is judged on half a second of samples of both streams received after the plant was seen obeying.
+tracking is judged on half a second of samples of both streams received once the error of the
+restart has decayed (``settle_s``: the arm swung freely between two controllers; judged 1.5 s
+after the plant obeyed, it was still falling at the rate Lambda of (3.50): 0.117 -> 0.073 rad).
 
-The transports are the ones users get: with LOCALHOST discovery rmw_fastrtps configures shared
-memory + UDPv4 itself (FASTDDS_BUILTIN_TRANSPORTS is ignored then; docs/nodes.md, "Transport").
+The transport is the one users get: the nodes' own Fast DDS profile (user data over UDPv4 on
+127.0.0.1, node_support.dds_environment; docs/nodes.md, "Transport"). On rmw_fastrtps's
+shared-memory default one restart in 20-30 was lost for good on the loaded machine: the new
+controller took the killed one's shared-memory port, and the plant wrote into a segment it had
+replaced or re-created (Fast DDS 2.14.5); with the profile no node opens such a port.
 """
 from __future__ import annotations
 
@@ -233,14 +238,6 @@ class Decoded:
         return self.by_stamp
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "product failure, recorded 2026-12-16 (loaded machine): restart 6 of 20 never received a "
-    "state (states_received_joint 0 for 64 s, the plant in command timeout) although the probe "
-    "saw its joint_states reader and effort_command writer in the graph; it had taken the "
-    "killed controller's participant id and so its shared-memory port (fastrtps_port25665), "
-    "as restarts 1-5 of that run did, which tracked. Suspected: Fast DDS replacing the dead "
-    "listener's port segment while the plant still writes to its old mapping (PR #4728); not "
-    "fixed yet"))
 def test_controller_restarted_20_times_into_a_running_plant(installed, users_transport,
                                                             ros_domain_id, tmp_path):
     settle = settle_s(load_scenario(SCENARIO))
