@@ -102,6 +102,8 @@ def default_controller_rate(rate: float) -> float:
     """The highest rate <= CONTROLLER_RATE_MAX that is a whole number of driver periods (the
     driver's ``rate`` itself when it is no higher)."""
     return rate / math.ceil(rate / CONTROLLER_RATE_MAX - 1e-9)
+
+
 START_TIMEOUT = 180.0
 
 
