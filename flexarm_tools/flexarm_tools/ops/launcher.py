@@ -551,6 +551,8 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
     if mode == "lockstep" and not error and len(log) != expected_rows:
         error = f"{len(log)} rows, expected {expected_rows} (incomplete: {rep['incomplete']})"
     info["error"] = error
+    missing = expected_rows - len(log) if mode == "realtime" and not error else 0
+    info["samples_missing"] = max(missing, 0)
     extra, extra_summary = (), None
     if estimates:
         from ..sim.observed_loop import ESTIMATE_COLUMNS, ros_estimator_summary
@@ -579,7 +581,24 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
                      f"{ps['latency_ms']['p99']:.3f} ms, missed {ps['missed_fraction']:.2e}")
         say(f"{len(log)} rows in {wall:.1f} s wall{extra}; wrote {out}/run.csv, summary.json, "
             "run_info.json")
+        line = missing_rows_warning(len(log), expected_rows, info["rows"].get("messages", {}),
+                                    "run.mcap" if csv_source == "mcap" else
+                                    "the launcher's logger")
+        if line:
+            say(line)
     return info
+
+
+def missing_rows_warning(rows: int, expected: int, received: dict, source: str) -> str | None:
+    """Real time: the line that says run.csv lacks samples (a state sample that ``source``
+    never received cannot be a row, marked or not), or None when none is missing."""
+    if rows >= expected:
+        return None
+    got = ", ".join(f"{k} {v}" for k, v in received.items())
+    return (f"WARNING: run.csv has {rows} of the {expected} rows expected: {source} did not "
+            f"receive the other samples (it got {got or 'no messages'}); the machine did not "
+            "keep up with this rate (recorder.log counts the losses; README, 'Not done / "
+            "known limits')")
 
 
 def main(argv=None) -> int:
