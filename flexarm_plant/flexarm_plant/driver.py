@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flexarm_msgs_cfg.contract import Reject
+from flexarm_msgs_cfg.contract import Reject, Rejection
 from flexarm_msgs_cfg.feedback import FeedbackCommand
 
 ACCEPT = ("effort", "feedback", "both")
@@ -90,7 +90,7 @@ class DriverTick:
     ramps: int = 0                         # entries into a ramp down (timeouts and stops)
     stops: int = 0                         # latched stops (`stop`)
     max_stop_step: float = 0.0             # largest |tau_k - tau_(k-1)| at a tick with r < 1
-    last_reason: str = ""
+    last_rejection: Rejection | None = None   # the newest rejection (str: its log line)
     state: str = "stopped"
     stop_reason: str = ""
 
@@ -165,45 +165,52 @@ class DriverTick:
         return float(self._lim.max() * min(1.0, tick_ns / self.ramp_time_ns))
 
     # ------------------------------------------------------------------------------ input
-    def _reject(self, reason: Reject, detail: str) -> tuple[bool, str]:
-        self.rejected[reason] += 1
-        self.last_reason = f"{reason}: {detail}"
-        return False, self.last_reason
+    def _reject(self, why: Rejection) -> tuple[bool, Rejection]:
+        """Count a rejection by its kind and keep it as `last_rejection`: (False, it)."""
+        self.rejected[why.reason] += 1
+        self.last_rejection = why
+        return False, why
 
-    def _buffer(self, p: _Pending) -> tuple[bool, str]:
+    def _buffer(self, p: _Pending) -> tuple[bool, Rejection | None]:
         if p.stamp_ns < self._newest_stamp or (self._active is not None
                                                 and p.stamp_ns < self._active.stamp_ns):
-            return self._reject(Reject.STALE, f"stamp {p.stamp_ns} ns older than the newest "
-                                              f"{max(self._newest_stamp, self.active_stamp_ns)} ns")
+            return self._reject(Rejection(Reject.STALE, f"stamp {p.stamp_ns} ns older than the "
+                                          f"newest {max(self._newest_stamp, self.active_stamp_ns)}"
+                                          " ns"))
         self._newest_stamp = max(self._newest_stamp, p.stamp_ns)
         key = -1 if self.lockstep else int(p.arrival_ns)
         i = bisect.bisect_right(self._keys, key)
         self._keys.insert(i, key)
         self._pending.insert(i, p)
         self.accepted[p.kind] += 1
-        return True, ""
+        return True, None
 
-    def offer_effort(self, tau, arrival_ns: int, stamp_ns: int | None = None) -> tuple[bool, str]:
+    def offer_effort(self, tau, arrival_ns: int, stamp_ns: int | None = None
+                     ) -> tuple[bool, Rejection | None]:
         """Buffer an effort command (2 values, N m) arriving at ``arrival_ns`` (driver clock);
         ``stamp_ns`` = the answered state's stamp (None: unstamped, ordered by arrival).
-        Returns (accepted, reason)."""
+        Returns (accepted, the `Rejection` or None)."""
         if self.accept == "feedback":
-            return self._reject(Reject.KIND, "effort commands are not accepted (accept = feedback)")
+            return self._reject(Rejection(Reject.KIND, "effort commands are not accepted "
+                                                       "(accept = feedback)"))
         tau = np.array(tau, dtype=float).ravel()
         if tau.shape != (2,):
-            return self._reject(Reject.LENGTH, f"{tau.size} efforts for 2 joints")
+            return self._reject(Rejection(Reject.LENGTH, f"{tau.size} efforts for 2 joints"))
         if not np.all(np.isfinite(tau)):
-            return self._reject(Reject.NONFINITE, f"effort = {tau.tolist()}")
+            return self._reject(Rejection(Reject.NONFINITE, f"effort = {tau.tolist()}"))
         return self._buffer(_Pending(int(arrival_ns), int(arrival_ns if stamp_ns is None
                                                           else stamp_ns), "effort", tau, None))
 
-    def offer_feedback(self, cmd: FeedbackCommand, arrival_ns: int) -> tuple[bool, str]:
-        """Buffer a feedback command arriving at ``arrival_ns``. Returns (accepted, reason)."""
+    def offer_feedback(self, cmd: FeedbackCommand, arrival_ns: int
+                       ) -> tuple[bool, Rejection | None]:
+        """Buffer a feedback command arriving at ``arrival_ns``. Returns (accepted, the
+        `Rejection` or None)."""
         if self.accept == "effort":
-            return self._reject(Reject.KIND, "feedback commands are not accepted (accept = effort)")
+            return self._reject(Rejection(Reject.KIND, "feedback commands are not accepted "
+                                                       "(accept = effort)"))
         bad = cmd.check()
         if bad is not None:
-            return self._reject(bad.reason, bad.detail)
+            return self._reject(bad)
         return self._buffer(_Pending(int(arrival_ns), int(cmd.stamp_ns), "feedback", None, cmd))
 
     def _replaces(self, p: _Pending) -> bool:

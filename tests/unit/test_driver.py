@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from flexarm_msgs_cfg.contract import Reject, Rejection
 from flexarm_msgs_cfg.feedback import STATE_NAMES, FeedbackCommand
 from flexarm_plant.driver import DriverTick
 
@@ -47,7 +48,7 @@ def test_the_newest_answer_wins_and_a_late_older_one_is_never_applied():
     assert d.tick(5 * MS, X0, 5 * MS)[0] == 2.0                     # the old one: superseded
     assert d.superseded == 1
     ok, why = d.offer_effort([9.0, 0.0], arrival_ns=6 * MS, stamp_ns=0)   # offered after: stale
-    assert not ok and why.startswith("stale")
+    assert not ok and why.reason is Reject.STALE and str(why).startswith("stale: ")
     # two arrivals before one tick: the newer stamp acts, the other is counted
     d.offer_effort([3.0, 0.0], arrival_ns=int(6.2 * MS), stamp_ns=2 * MS)
     d.offer_effort([4.0, 0.0], arrival_ns=int(6.4 * MS), stamp_ns=3 * MS)
@@ -76,7 +77,8 @@ def test_feedback_is_evaluated_with_the_drivers_state_and_clock_and_clamped():
 def test_accept_selects_the_command_kinds():
     d = make(accept="effort")
     ok, why = d.offer_feedback(fb(0), 0)
-    assert not ok and why.startswith("kind") and d.rejected["kind"] == 1
+    assert not ok and why.reason is Reject.KIND and str(why).startswith("kind: ")
+    assert d.rejected["kind"] == 1
     d = make(accept="feedback")
     assert not d.offer_effort([1.0, 1.0], 0, 0)[0]
     d = make(accept="both")
@@ -91,7 +93,8 @@ def test_accept_selects_the_command_kinds():
 
 def test_malformed_commands_are_rejected_whole():
     d = make()
-    assert d.offer_effort([1.0, math.nan], 0, 0) == (False, d.last_reason)
+    assert d.offer_effort([1.0, math.nan], 0, 0) == (False, d.last_rejection)
+    assert d.last_rejection == Rejection(Reject.NONFINITE, "effort = [1.0, nan]")
     assert d.rejected["nonfinite"] == 1
     assert not d.offer_effort([1.0, 2.0, 3.0], 0, 0)[0] and d.rejected["length"] == 1
     bad = fb(0)

@@ -88,7 +88,8 @@ def test_rejection_is_a_frozen_value():
 def test_the_driver_counts_each_kind_of_the_check(change, kind, name):
     d = DriverTick((20.0, 20.0))
     ok, why = d.offer_feedback(bad(change), 0)
-    assert not ok and why == d.last_reason == str(bad(change).check())
+    assert not ok and why is d.last_rejection and why == bad(change).check()
+    assert why.reason is kind and str(why) == str(bad(change).check())
     assert {k: v for k, v in d.rejected.items() if v} == {kind.value: 1}
     counters = d.counters()
     assert counters[f"driver_rejected_{kind.value}"] == 1
@@ -120,6 +121,37 @@ def test_a_message_the_codec_refuses_is_counted_by_its_kind():
         assert not ok and g.last_rejection.reason is kind
         assert str(why).startswith(f"{kind.value}: ")
         assert g.rejected[kind.value] == 1
+
+
+@pytest.mark.parametrize("accept, offer, kind, line", [
+    ("feedback", ([1.0, 2.0], 0, 0), Reject.KIND,
+     "kind: effort commands are not accepted (accept = feedback)"),
+    ("both", ([1.0, 2.0, 3.0], 0, 0), Reject.LENGTH, "length: 3 efforts for 2 joints"),
+    ("both", ([1.0, float("inf")], 0, 0), Reject.NONFINITE, "nonfinite: effort = [1.0, inf]"),
+    ("both", ([1.0, 2.0], 0, 1 * MS), Reject.STALE,
+     "stale: stamp 1000000 ns older than the newest 2000000 ns")])
+def test_the_driver_rejects_an_effort_with_a_rejection_of_its_kind(accept, offer, kind, line):
+    """DriverTick.offer_effort: (False, the Rejection) counted once under driver_rejected_<kind>
+    and kept as last_rejection, its text the log line; an accepted offer: (True, None)."""
+    d = DriverTick((20.0, 20.0), accept=accept)
+    if kind is Reject.STALE:
+        assert d.offer_effort([0.5, 0.5], 0, 2 * MS) == (True, None)
+    ok, why = d.offer_effort(*offer)
+    assert ok is False and isinstance(why, Rejection) and why is d.last_rejection
+    assert why.reason is kind and str(why) == line
+    assert {k: v for k, v in d.rejected.items() if v} == {kind.value: 1}
+    assert d.counters()[f"driver_rejected_{kind.value}"] == 1
+    assert d.offer_feedback(good(3 * MS), 0) == ((False, d.last_rejection) if accept == "effort"
+                                                 else (True, None))
+    assert d.last_rejection is why                      # an accepted offer keeps the last one
+
+
+def test_the_driver_rejects_a_feedback_command_it_does_not_take():
+    d = DriverTick((20.0, 20.0), accept="effort")
+    ok, why = d.offer_feedback(good(), 0)
+    assert (ok, why) == (False, Rejection(Reject.KIND, "feedback commands are not accepted "
+                                                       "(accept = effort)"))
+    assert why is d.last_rejection and d.rejected["kind"] == 1
 
 
 def test_counter_keys_are_the_kinds_strings():
