@@ -60,3 +60,21 @@ def test_an_empty_variable_gets_the_profile(tmp_path):
     env = {PROFILES_ENV: ""}
     dds_environment(env, cwd=str(tmp_path))
     assert env[PROFILES_ENV] == DDS_PROFILE
+
+
+def test_the_opt_in_shared_memory_profile_gives_no_locator():
+    """config/fastdds_shm_profile.xml (docs/nodes.md, "The price of UDP"): one default
+    participant profile and no locator or transport of its own, so Fast DDS's registered
+    transports (shared memory first) make the locators, as without any profile."""
+    shm = os.path.join(os.path.dirname(DDS_PROFILE), "fastdds_shm_profile.xml")
+    root = ET.parse(shm).getroot()
+    defaults = [p for p in root.iter(NS + "participant")
+                if p.get("is_default_profile") == "true"]
+    assert len(defaults) == 1
+    for tag in ("defaultUnicastLocatorList", "defaultMulticastLocatorList",
+                "metatrafficUnicastLocatorList", "metatrafficMulticastLocatorList",
+                "userTransports", "transport_descriptors", "useBuiltinTransports"):
+        assert not list(root.iter(NS + tag)), tag
+    env = {PROFILES_ENV: shm}
+    dds_environment(env)
+    assert env[PROFILES_ENV] == shm            # the user's choice is kept
