@@ -6,7 +6,7 @@
 
       FASTRTPS_DEFAULT_PROFILES_FILE=$PWD/flexarm_msgs_cfg/flexarm_msgs_cfg/config/fastdds_shm_profile.xml scripts/soak ...
 
-  Measured 2026-12-16 21:33-21:37, scripts/soak --duration 60 --load (1 kHz driver, 500 Hz
+  Measured 2026-12-16 21:33-21:37, a 60 s scripts/soak with its load option (1 kHz driver, 500 Hz
   controller), one after the other: this profile kept control 60 of 60 s, 0 messages lost,
   latency p99 6.3 ms; the nodes' default (fastdds_profile.xml, UDPv4 only) lost control after
   31.4 s, 118,797 messages lost, p99 91 ms. The price: a controller restarted after SIGKILL into
