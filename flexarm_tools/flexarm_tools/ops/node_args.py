@@ -1,0 +1,63 @@
+"""scripts/ros2run's first-use check (flexarm_tools/precheck.py): the scenario file a node is
+given, checked before the minutes of setup, as scripts/simulate and scripts/run check theirs.
+
+    python -m flexarm_tools.precheck flexarm_tools.ops.node_args PKG EXE [--ros-args ...]
+
+A node takes its scenario from the parameter ``scenario`` (``-p scenario:=FILE`` or a
+``--params-file``, whose ``ros__parameters`` of any node entry count). Without rclpy, which the
+light check environment lacks, this reads those the way rcl does for the one parameter and
+loads the file with the scenario loader the node uses: a misspelled key or an angle without a
+unit is the same one line, exit code 2. Anything else (the other parameters, their ranges) is
+left to the node, which checks them at start-up."""
+from __future__ import annotations
+
+import sys
+
+from flexarm_msgs_cfg.params import ParameterError, load_yaml
+
+
+def scenario_argument(args: list[str]) -> str | None:
+    """The ``scenario`` parameter among ROS arguments (the last given wins, as in rcl); None
+    if none is given."""
+    found = None
+    ros = False
+    it = iter(range(len(args)))
+    for i in it:
+        a = args[i]
+        if a == "--ros-args":
+            ros = True
+        elif a == "--":
+            ros = False
+        elif ros and a in ("-p", "--param") and i + 1 < len(args):
+            name, _, value = args[i + 1].partition(":=")
+            if name == "scenario":
+                found = value
+            next(it, None)
+        elif ros and a == "--params-file" and i + 1 < len(args):
+            data = load_yaml(args[i + 1])
+            for entry in data.values():
+                params = entry.get("ros__parameters") if isinstance(entry, dict) else None
+                if isinstance(params, dict) and "scenario" in params:
+                    found = str(params["scenario"])
+            next(it, None)
+    return found
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pkg = argv[0] if argv else "ros2run"
+    try:
+        name = scenario_argument(argv[2:])
+        if name:
+            from flexarm_msgs_cfg.scenario import load_scenario
+            load_scenario(name)
+    except ParameterError as exc:
+        print(f"{pkg}: invalid parameter: {exc}", file=sys.stderr)
+        return 2
+    from ..precheck import checkpoint
+    checkpoint()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
