@@ -13,6 +13,9 @@ DDS_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "config",
                            "fastdds_profile.xml")
 # the profile Fast DDS loads from the working directory when PROFILES_ENV is unset: the user's too
 CWD_PROFILE = "DEFAULT_FASTRTPS_PROFILES.xml"
+# the socket buffers DDS_PROFILE asks for (its sendBufferSize, receiveBufferSize); the kernel
+# caps a request at net.core.rmem_max / wmem_max
+SOCKET_BUFFER_BYTES = 4 * 1024 * 1024
 
 
 def dds_environment(environ, cwd: str = ".") -> None:
@@ -31,3 +34,29 @@ def dds_environment(environ, cwd: str = ".") -> None:
     environ.setdefault(PUBLICATION_MODE_ENV, "SYNCHRONOUS")
     if not environ.get(PROFILES_ENV) and not os.path.isfile(os.path.join(cwd, CWD_PROFILE)):
         environ[PROFILES_ENV] = DDS_PROFILE
+
+
+def socket_buffer_shortfall(environ, proc_sys: str = "/proc/sys") -> str:
+    """One warning line when the kernel caps the socket buffers of `DDS_PROFILE` below what it
+    asks for (a stock Linux allows 208 KiB), else "" (also when a user's own profile is in use
+    or the limits cannot be read). With small buffers a reader stalled for some tens of ms at
+    1 kHz drops datagrams, and a reliable reader holds every later sample until the gap is
+    repaired (config/fastdds_profile.xml)."""
+    if environ.get(PROFILES_ENV) != DDS_PROFILE:
+        return ""
+    low = {}
+    for name in ("rmem_max", "wmem_max"):
+        try:
+            with open(os.path.join(proc_sys, "net", "core", name)) as fh:
+                value = int(fh.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue
+        if value < SOCKET_BUFFER_BYTES:
+            low[name] = value
+    if not low:
+        return ""
+    return (", ".join(f"net.core.{n} = {v}" for n, v in low.items())
+            + f" B caps the UDP socket buffers below the {SOCKET_BUFFER_BYTES} B the nodes' DDS "
+            "profile asks for: under load a full buffer drops samples and reliable topics stall "
+            "until repaired; raise it: sudo sysctl -w "
+            + " ".join(f"net.core.{n}={SOCKET_BUFFER_BYTES}" for n in low))

@@ -26,7 +26,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from . import contract
 from .dds_env import (CWD_PROFILE, DDS_PROFILE, PROFILES_ENV,  # noqa: F401 (re-exported)
-                      PUBLICATION_MODE_ENV, dds_environment)
+                      PUBLICATION_MODE_ENV, dds_environment, socket_buffer_shortfall)
 from .params import ParameterError
 from .scenario import Scenario, load_scenario
 
@@ -427,6 +427,9 @@ class NodeShell:
             why = realtime_scheduling(sched_priority) if sched_priority else ""
             if why:
                 self.log.warning(f"{why}; running with normal scheduling")
+            short = socket_buffer_shortfall(os.environ)
+            if short:
+                self.log.warning(short)
         import gc
         gc.collect()
         gc.freeze()

@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 
 from flexarm_msgs_cfg import cdr, contract, node_support
+from flexarm_msgs_cfg.dds_env import SOCKET_BUFFER_BYTES
 from flexarm_msgs_cfg.scenario import load_scenario
 from flexarm_tools.ops.soak import Rig
 
@@ -96,19 +97,29 @@ import rclpy
 rclpy.init()
 node = rclpy.create_node("shm_probe")
 time.sleep(0.5)
-inodes = set()
+import socket
+inodes = {}
 for fd in os.listdir("/proc/self/fd"):
     try:
         m = re.fullmatch(r"socket:\[(\d+)\]", os.readlink(f"/proc/self/fd/{fd}"))
     except OSError:
         continue
     if m:
-        inodes.add(m.group(1))
-udp = {int(f[1].rsplit(":", 1)[1], 16) for f in
-       (line.split() for line in open("/proc/net/udp").readlines()[1:]) if f[9] in inodes}
+        inodes[m.group(1)] = int(fd)
+rows = [line.split() for line in open("/proc/net/udp").readlines()[1:]]
+udp = {int(f[1].rsplit(":", 1)[1], 16) for f in rows if f[9] in inodes}
 shm = {int(line.split("/dev/shm/fastrtps_port")[1].split()[0]) for line in open("/proc/self/maps")
        if "/dev/shm/fastrtps_port" in line}
-print(len(udp), len(shm & udp))
+# the receive buffers of the participant's discovery and user-data sockets (7400 + 250 d + ...)
+domain = int(os.environ.get("ROS_DOMAIN_ID") or 0)
+base = 7400 + 250 * domain
+rcvbuf = []
+for f in rows:
+    port = int(f[1].rsplit(":", 1)[1], 16)
+    if f[9] in inodes and base + 10 <= port < base + 250:
+        with socket.socket(fileno=os.dup(inodes[f[9]])) as sock:
+            rcvbuf.append(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+print(len(udp), len(shm & udp), min(rcvbuf))
 """
 
 
@@ -118,17 +129,22 @@ def test_the_nodes_open_no_shared_memory_port(users_transport, tmp_path):
     LOCALHOST discovery does (rmw_fastrtps registers shared memory + UDPv4 itself; Fast DDS
     2.14.5 then creates a shared-memory port for user data, the transport a restarted controller
     was lost on; docs/nodes.md, "Transport")."""
-    own = {}
+    own, rcvbuf = {}, {}
     for kind in ("plain", "nodes"):
         r = subprocess.run([sys.executable, "-c", OWN_PORTS, kind], cwd=tmp_path,
                            env={**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"},
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
-        udp, shm = map(int, r.stdout.split()[-2:])
+        udp, shm, rcvbuf[kind] = map(int, r.stdout.split()[-3:])
         assert udp >= 2, (kind, r.stdout)          # discovery and user data on UDP
         own[kind] = shm
     assert own["plain"] >= 1, own
     assert own["nodes"] == 0, own
+    # the profile's socket buffers, as far as the kernel allows (it doubles a request and caps it
+    # at net.core.rmem_max): the default overflowed under load (config/fastdds_profile.xml)
+    with open("/proc/sys/net/core/rmem_max") as fh:
+        cap = int(fh.read())
+    assert rcvbuf["nodes"] >= 2 * min(SOCKET_BUFFER_BYTES, cap), rcvbuf
 
 
 def plant_counter(rig, key) -> int:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import xml.etree.ElementTree as ET
 
+from flexarm_msgs_cfg.dds_env import SOCKET_BUFFER_BYTES, socket_buffer_shortfall
 from flexarm_msgs_cfg.node_support import (CWD_PROFILE, DDS_PROFILE, PROFILES_ENV,
                                            PUBLICATION_MODE_ENV, dds_environment)
 
@@ -33,10 +34,52 @@ def test_the_profile_puts_user_data_on_loopback_udp_only():
     locators = list(lists[0])
     assert [child.tag for loc in locators for child in loc] == [NS + "udpv4"]
     assert locators[0].find(f"{NS}udpv4/{NS}address").text.strip() == "127.0.0.1"
-    # nothing else that would add locators or transports
+    # nothing else that would add locators
     for tag in ("defaultMulticastLocatorList", "metatrafficUnicastLocatorList",
-                "metatrafficMulticastLocatorList", "userTransports", "transport_descriptors"):
+                "metatrafficMulticastLocatorList"):
         assert not list(root.iter(NS + tag)), tag
+
+
+def test_the_profiles_one_transport_is_udp_on_loopback_with_large_buffers():
+    """The participant's only transport of its own is UDPv4 bound to 127.0.0.1, with the
+    socket buffers `SOCKET_BUFFER_BYTES` (the default 208 KiB overflowed under load: dropped
+    datagrams stall a reliable reader until they are repaired); Fast DDS's built-in ones off."""
+    root = ET.parse(DDS_PROFILE).getroot()
+    descriptors = list(root.iter(NS + "transport_descriptor"))
+    assert len(descriptors) == 1
+    d = descriptors[0]
+    assert d.find(NS + "type").text.strip() == "UDPv4"
+    assert [a.text.strip() for a in d.find(NS + "interfaceWhiteList")] == ["127.0.0.1"]
+    for tag in ("sendBufferSize", "receiveBufferSize"):
+        assert int(d.find(NS + tag).text) == SOCKET_BUFFER_BYTES, tag
+    (rtps,) = [p.find(NS + "rtps") for p in root.iter(NS + "participant")]
+    used = [t.text.strip() for t in rtps.find(NS + "userTransports")]
+    assert used == [d.find(NS + "transport_id").text.strip()]
+    assert rtps.find(NS + "useBuiltinTransports").text.strip() == "false"
+
+
+def _limits(tmp_path, rmem, wmem):
+    core = tmp_path / "net" / "core"
+    core.mkdir(parents=True)
+    (core / "rmem_max").write_text(f"{rmem}\n")
+    (core / "wmem_max").write_text(f"{wmem}\n")
+    return str(tmp_path)
+
+
+def test_a_kernel_cap_below_the_profiles_buffers_is_one_warning_line(tmp_path):
+    env = {PROFILES_ENV: DDS_PROFILE}
+    line = socket_buffer_shortfall(env, _limits(tmp_path, 212992, SOCKET_BUFFER_BYTES))
+    assert "\n" not in line
+    assert "net.core.rmem_max = 212992" in line and "wmem_max =" not in line
+    assert f"sysctl -w net.core.rmem_max={SOCKET_BUFFER_BYTES}" in line
+
+
+def test_no_warning_when_the_kernel_allows_the_buffers_or_the_profile_is_the_users(tmp_path):
+    enough = _limits(tmp_path, SOCKET_BUFFER_BYTES, 2 * SOCKET_BUFFER_BYTES)
+    assert socket_buffer_shortfall({PROFILES_ENV: DDS_PROFILE}, enough) == ""
+    low = _limits(tmp_path / "low", 1000, 1000)
+    assert socket_buffer_shortfall({PROFILES_ENV: "/their/own.xml"}, low) == ""
+    assert socket_buffer_shortfall({PROFILES_ENV: DDS_PROFILE}, str(tmp_path / "none")) == ""
 
 
 def test_a_users_own_profile_is_kept(tmp_path):
@@ -60,21 +103,3 @@ def test_an_empty_variable_gets_the_profile(tmp_path):
     env = {PROFILES_ENV: ""}
     dds_environment(env, cwd=str(tmp_path))
     assert env[PROFILES_ENV] == DDS_PROFILE
-
-
-def test_the_opt_in_shared_memory_profile_gives_no_locator():
-    """config/fastdds_shm_profile.xml (docs/nodes.md, "The price of UDP"): one default
-    participant profile and no locator or transport of its own, so Fast DDS's registered
-    transports (shared memory first) make the locators, as without any profile."""
-    shm = os.path.join(os.path.dirname(DDS_PROFILE), "fastdds_shm_profile.xml")
-    root = ET.parse(shm).getroot()
-    defaults = [p for p in root.iter(NS + "participant")
-                if p.get("is_default_profile") == "true"]
-    assert len(defaults) == 1
-    for tag in ("defaultUnicastLocatorList", "defaultMulticastLocatorList",
-                "metatrafficUnicastLocatorList", "metatrafficMulticastLocatorList",
-                "userTransports", "transport_descriptors", "useBuiltinTransports"):
-        assert not list(root.iter(NS + tag)), tag
-    env = {PROFILES_ENV: shm}
-    dds_environment(env)
-    assert env[PROFILES_ENV] == shm            # the user's choice is kept

@@ -12,9 +12,29 @@
   plant, at SCHED_FIFO, finds the starting controller's port unresponsive for 1 s and re-creates
   the live port (docs/nodes.md, "Transport"). With this locator the nodes open no
   shared-memory port, and discovery (metatraffic) is UDP on loopback as before.
+
+  The UDPv4 transport is our own so that its sockets get 4 MiB buffers (the kernel doubles the
+  value and caps it at net.core.rmem_max / wmem_max). With the system's default 208 KiB, a
+  reader stalled for some tens of ms at 1 kHz (the recorder at normal priority beside busy
+  processes, a node throttled by the kernel's real-time budget) overflowed its socket: the
+  datagrams were dropped, and a reliable reader then holds every later sample until the gap is
+  repaired, up to the writer's next heartbeat. Measured with the soak's load option, 40 s each:
+  with the default buffers one run of three lost control after 30.3 s and another lost 3,074
+  samples in the recorder; with these, no datagram was dropped (README, "Transport").
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
+    <transport_descriptors>
+      <transport_descriptor>
+        <transport_id>flexarm_udpv4_loopback</transport_id>
+        <type>UDPv4</type>
+        <sendBufferSize>4194304</sendBufferSize>
+        <receiveBufferSize>4194304</receiveBufferSize>
+        <interfaceWhiteList>
+          <address>127.0.0.1</address>
+        </interfaceWhiteList>
+      </transport_descriptor>
+    </transport_descriptors>
     <participant profile_name="flexarm_nodes" is_default_profile="true">
       <rtps>
         <defaultUnicastLocatorList>
@@ -24,6 +44,10 @@
             </udpv4>
           </locator>
         </defaultUnicastLocatorList>
+        <userTransports>
+          <transport_id>flexarm_udpv4_loopback</transport_id>
+        </userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
       </rtps>
     </participant>
   </profiles>

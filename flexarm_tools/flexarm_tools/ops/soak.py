@@ -701,6 +701,10 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
             busy = start_load()
             say(f"load: {len(busy)} busy processes (one per core)")
         rig.probe.watch_diagnostics()
+        from flexarm_msgs_cfg.dds_env import socket_buffer_shortfall
+        short = socket_buffer_shortfall(os.environ)   # the probe set the nodes' profile
+        if short:
+            say(f"WARNING: {short}")
         say(f"starting (ROS_DOMAIN_ID={domain_id}, {out})")
         rig.start_all(record=True)
         plant = rig.procs["plant"]
