@@ -7,8 +7,8 @@ import os
 
 PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
 PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"       # read by Fast DDS 2.14 at the first participant
-# the nodes' profile: user data over UDPv4 on 127.0.0.1, no shared-memory port (config/ and
-# share/flexarm_msgs_cfg/config/)
+# the nodes' profile: user data over UDPv4 on 127.0.0.1 with large socket buffers, no
+# shared-memory port (config/ and share/flexarm_msgs_cfg/config/)
 DDS_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "config",
                            "fastdds_profile.xml")
 # the profile Fast DDS loads from the working directory when PROFILES_ENV is unset: the user's too
@@ -29,8 +29,11 @@ def dds_environment(environ, cwd: str = ".") -> None:
     - Fast DDS loads `DDS_PROFILE`: user data over UDPv4 on loopback, not shared memory, whose
       ports in Fast DDS 2.14.5 a controller restarted after SIGKILL into a running plant could
       lose for good (the plant writing into a replaced port segment; README, docs/nodes.md
-      "Transport"). A user's own profile wins: `PROFILES_ENV` set (not empty; Fast DDS cannot
-      load an empty name) or a `CWD_PROFILE` in ``cwd``, which Fast DDS loads by itself."""
+      "Transport"), through a UDPv4 transport of its own with `SOCKET_BUFFER_BYTES` socket
+      buffers (the default 208 KiB overflowed under load; docs/nodes.md "Socket buffers",
+      `socket_buffer_shortfall`). A user's own profile wins: `PROFILES_ENV` set (not empty;
+      Fast DDS cannot load an empty name) or a `CWD_PROFILE` in ``cwd``, which Fast DDS loads
+      by itself."""
     environ.setdefault(PUBLICATION_MODE_ENV, "SYNCHRONOUS")
     if not environ.get(PROFILES_ENV) and not os.path.isfile(os.path.join(cwd, CWD_PROFILE)):
         environ[PROFILES_ENV] = DDS_PROFILE
