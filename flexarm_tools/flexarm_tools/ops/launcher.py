@@ -20,6 +20,16 @@
    convention of scripts/simulate), summary.json, scenario.yaml, run_info.json (domain, exit
    codes, message counts, plant timing statistics) and the node logs DIR/*.log.
 
+``--controller-rate HZ`` (real time; issue 8 multi-rate): the plant (the driver) runs at the
+scenario's rate, the controller at HZ, a whole number of driver periods: it answers every m-th
+state, its sampled law at its own period, and the driver evaluates the feedback command it holds
+at every tick. Default in real time: `default_controller_rate` (at most `CONTROLLER_RATE_MAX`,
+500 Hz, as scripts/soak: a 1 kHz Python controller and plant would use up the 2 cores' real-time
+budget and run.csv would miss rows); in lock-step the driver's rate (the plant waits for an
+answer to every state, so a slower controller is refused). The states the controller did not
+answer are rows of run.csv with ``command_fresh`` = 0 (`runlog`); run_info.json has
+``controller_rate_hz`` and ``controller_answers_every``.
+
 ``--sensors FILE``: the plant in sensor mode, the estimator node between it and the
 controller; run.csv keeps the true state in its usual columns and adds the estimate columns of
 scripts/simulate --sensors (`observed_loop.ESTIMATE_COLUMNS`, from the estimator's topics paired
@@ -65,6 +75,53 @@ PACKAGES = ("flexarm_msgs", "flexarm_msgs_cfg", "flexarm_plant", "flexarm_contro
 # (tests/conftest.py) and never 0, the default domain where a user's own nodes meet.
 PRIVATE_DOMAINS = range(81, 102)
 _STAMP = struct.Struct("<iI")
+# The controller's default rate in real time at most this (the driver keeps its rate; scripts/run
+# and scripts/soak): at 1 kHz each Python node needs 0.9-1.0 of a core (measured: /proc CPU time,
+# perf: ~55 % Python, ~16 % Fast DDS), so on 2 cores the real-time threads use up the kernel's RT
+# budget (95 % per second) and stall up to 50 ms about once a second ("stopped (stale)" 601 times
+# in a 600 s soak, control lost after 25-29 s with and without --load; a 1 kHz scripts/run loses
+# rows); at 500 Hz the controller needs half of that.
+CONTROLLER_RATE_MAX = 500.0
+
+
+def default_controller_rate(rate: float) -> float:
+    """The highest rate <= CONTROLLER_RATE_MAX that is a whole number of driver periods (the
+    driver's ``rate`` itself when it is no higher)."""
+    return rate / math.ceil(rate / CONTROLLER_RATE_MAX - 1e-9)
+
+
+def controller_rate_error(controller_rate: float, rate: float, mode: str = "realtime",
+                          rate_name: str = "--rate") -> str | None:
+    """Why a controller at ``controller_rate`` Hz cannot serve a driver at ``rate`` Hz (the
+    text after the option and value), None if it can: its period must be a whole number of
+    driver periods (the controller answers every m-th state, issue 8 multi-rate) and, below
+    the driver's rate, the run real time (in lock-step the plant waits for an answer to every
+    state and the controller answers each one, so its law would run at the wrong period)."""
+    from flexarm_msgs_cfg.scenario import RATE_MIN
+    c = controller_rate
+    if not (math.isfinite(c) and RATE_MIN <= c <= rate) or \
+            contract.period_ns(c) % contract.period_ns(rate):
+        return (f"must be a whole number of {rate_name} periods (at most {rate_name} {rate:g} "
+                f"Hz, at least {RATE_MIN:g} Hz)")
+    if c != rate and mode != "realtime":
+        return (f"below {rate_name} {rate:g} Hz only in real time (lock-step: the plant waits "
+                "for the controller's answer to every state)")
+    return None
+
+
+def _nth(m: int) -> str:
+    """2nd, 3rd, 4th, ... 11th, 21st."""
+    suffix = "th" if 10 <= m % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(m % 10, "th")
+    return f"{m}{suffix}"
+
+
+def controller_rate_for(mode: str, rate: float, requested: float | None = None) -> float:
+    """The controller's rate of a run: ``requested``, else in real time
+    `default_controller_rate` (a newcomer's 1 kHz run then keeps its rows), in lock-step the
+    driver's ``rate`` (single-rate, bit-identical to scripts/simulate)."""
+    if requested is not None:
+        return float(requested)
+    return default_controller_rate(rate) if mode == "realtime" else float(rate)
 
 
 # ---------------------------------------------------------------------------- environment
@@ -327,10 +384,16 @@ def recorder_priority(node_params: dict) -> list[str]:
     return ["--sched-priority", str(prio - 1)] if prio > 1 else []
 
 
-def write_params(path: Path, scen, mode: str, extra_plant: dict, sensors: str | None = None) -> None:
+def write_params(path: Path, scen, mode: str, extra_plant: dict, sensors: str | None = None,
+                 controller_rate: float | None = None) -> None:
+    """DIR/params.yaml of the nodes; ``controller_rate`` (Hz, below the scenario's rate, real
+    time): the controller's own ``rate`` (multi-rate: it answers every m-th state and its
+    sampled law uses its own period), the plant (driver) and the estimator keep the scenario's."""
     c = scen.controller
     common = {"scenario": str(scen.source or scen.name), "mode": mode, "rate": float(c.rate_hz)}
     ctrl = {"discretization": c.discretization, "law": c.law}
+    if controller_rate is not None and float(controller_rate) != float(c.rate_hz):
+        ctrl["rate"] = float(controller_rate)
     plant = {"duration": float(scen.duration), **extra_plant}
     doc = {"flexarm_plant": {"ros__parameters": {**common, **plant}},
            "flexarm_controller": {"ros__parameters": {**common, **ctrl}}}

@@ -7,7 +7,8 @@
 
 ``scripts/soak --duration 600 --load`` is the figure of issue 8 (real time that keeps the arm
 under control): the driver (plant) at 1 kHz, the controller at 500 Hz (`CONTROLLER_RATE_MAX`:
-a 1 kHz Python controller and plant use up 2 cores), recording, one busy process per core the
+a 1 kHz Python controller and plant use up 2 cores; the default and the check of
+--controller-rate are scripts/run's, launcher.py), recording, one busy process per core the
 whole run.
 
 Starts, from the colcon install space, the recorder (flexarm_tools recorder_node, DIR/run.mcap),
@@ -63,7 +64,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import signal
 import subprocess
@@ -76,7 +76,9 @@ import yaml
 from flexarm_msgs_cfg import contract
 
 from . import lifetime
-from .launcher import recorder_priority
+# the controller's rate, shared with scripts/run (its default and its check)
+from .launcher import (CONTROLLER_RATE_MAX, controller_rate_error,  # noqa: F401
+                       default_controller_rate, recorder_priority)
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 # flexarm_msgs: the interface package (generated Python module and libraries)
@@ -90,20 +92,6 @@ COMMAND_TOPICS = ("/" + contract.EFFORT_COMMAND, "/" + contract.EFFORT_CONTROLLE
 ESTIMATOR_NODE = contract.ESTIMATOR_NODE
 ESTIMATE_TOPICS = ("/" + contract.ESTIMATE_JOINT_STATES, "/" + contract.ESTIMATE_ELASTIC_STATES)
 ERROR_RATIO_TARGET = 2.0       # issue 8: theta error RMS <= 2 x the lock-step run's
-# The controller's default rate at most this (the driver keeps --rate): at 1 kHz each Python
-# node needs 0.9-1.0 of a core (measured: /proc CPU time, perf: ~55 % Python, ~16 % Fast DDS),
-# so on 2 cores the real-time threads use up the kernel's RT budget (95 % per second) and stall
-# up to 50 ms about once a second ("stopped (stale)" 601 times in a 600 s soak, control lost
-# after 25-29 s with and without --load); at 500 Hz the controller needs half of that.
-CONTROLLER_RATE_MAX = 500.0
-
-
-def default_controller_rate(rate: float) -> float:
-    """The highest rate <= CONTROLLER_RATE_MAX that is a whole number of driver periods (the
-    driver's ``rate`` itself when it is no higher)."""
-    return rate / math.ceil(rate / CONTROLLER_RATE_MAX - 1e-9)
-
-
 START_TIMEOUT = 180.0
 
 
@@ -864,12 +852,9 @@ def main(argv=None) -> int:
     if not args.duration > 0 or not args.rate > 0:
         ap.error("--duration and --rate must be > 0")
     if args.controller_rate is not None:
-        from flexarm_msgs_cfg.contract import period_ns
-        c = args.controller_rate
-        if not (math.isfinite(c) and 0 < c <= args.rate) or \
-                period_ns(c) % period_ns(args.rate):
-            print(f"soak: --controller-rate {c:g}: must be a whole number of --rate periods "
-                  f"(at most --rate {args.rate:g} Hz)", file=sys.stderr)
+        why = controller_rate_error(args.controller_rate, args.rate)
+        if why:
+            print(f"soak: --controller-rate {args.controller_rate:g}: {why}", file=sys.stderr)
             return 2
     from flexarm_msgs_cfg.params import ParameterError
     from flexarm_msgs_cfg.scenario import load_scenario
