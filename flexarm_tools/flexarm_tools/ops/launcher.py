@@ -1,7 +1,8 @@
 """scripts/run: one scenario through the two ROS nodes (separate processes), logged to run.csv.
 
     scripts/run --scenario NAME [--mode lockstep|realtime] [--duration S] [--rate HZ]
-                [--discretization direct|sampled] [--law 3.1|3.2] [--log-rate HZ] --out DIR
+                [--discretization direct|sampled] [--law 3.1|3.2] [--log-rate HZ]
+                [--controller-rate HZ] --out DIR
 
 1. validates the scenario and the overrides (the same options as scripts/simulate);
 2. runs in the exported ROS_DOMAIN_ID (or --domain-id), so the user's own tools on that domain
@@ -424,14 +425,15 @@ class _StartError(Exception):
 def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = None,
         timeout: float | None = None, from_source: bool = False, quiet: bool = False,
         root: Path | None = None, record: bool = False, csv_source: str | None = None,
-        sensors: str | None = None) -> dict:
+        sensors: str | None = None, controller_rate: float | None = None) -> dict:
     """Run ``scen`` through the nodes; writes the run directory; returns run_info.
 
     ``record``: also record DIR/run.mcap with the recorder node (flexarm_tools recorder_node);
     ``csv_source``: "mcap" (the recording; the default when recording: the in-process logger
     is then not subscribed, so the loop's publishers serve one reader fewer) or "logger" (the
     in-process logger; with a recording too, run_info says whether the two give the same
-    rows)."""
+    rows). ``controller_rate``: the controller's rate in Hz (`controller_rate_for`: None = in
+    real time `default_controller_rate`, in lock-step the scenario's rate)."""
     if csv_source is None:
         csv_source = "mcap" if record else "logger"
     if csv_source == "mcap" and not record:
@@ -445,6 +447,11 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
     c = scen.controller
     period = contract.period_ns(c.rate_hz)
     nsteps = int(round(scen.duration * 1e9 / period)) + 1
+    crate = controller_rate_for(mode, c.rate_hz, controller_rate)
+    why = controller_rate_error(crate, c.rate_hz, mode)
+    if why:
+        raise ValueError(f"controller_rate {crate:g}: {why}")
+    answer_every = contract.period_ns(crate) // period    # m: it answers every m-th state
     if timeout is None:
         timeout = 120.0 + (nsteps / 200.0 if mode == "lockstep" else 2 * scen.duration)
     lock = DomainLock(domain_id)
@@ -458,15 +465,24 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
     use_logger = csv_source == "logger"
     readers = int(use_logger) + int(record)          # besides the controller
     write_params(params, scen, mode, {"stats_file": str(stats_file),
-                                      "min_subscribers": 1 + readers}, sensors)
+                                      "min_subscribers": 1 + readers}, sensors, crate)
     mcap = out / "run.mcap"
     if record and mcap.exists():
         mcap.unlink()
     info = {"scenario": scen.name, "mode": mode, "rate_hz": c.rate_hz, "law": c.law,
             "discretization": c.discretization, "duration": scen.duration,
-            "expected_samples": nsteps, "log_every": log_every, "ros_domain_id": dom}
+            "expected_samples": nsteps, "log_every": log_every, "ros_domain_id": dom,
+            "controller_rate_hz": crate, "controller_answers_every": answer_every}
     say = (lambda *a: None) if quiet else (lambda m: print(f"run: {m}", file=sys.stderr))
-    say(f"{scen.name}, law {c.law}, {c.discretization} at {c.rate_hz:g} Hz, {scen.duration:g} s, "
+    rates = f"{c.discretization} at {c.rate_hz:g} Hz"
+    if answer_every > 1:
+        rates = (f"{c.discretization}, driver at {c.rate_hz:g} Hz, controller at {crate:g} Hz "
+                 "(answers every "
+                 f"{_nth(answer_every)} state" + (
+                     f"; the real-time default above {CONTROLLER_RATE_MAX:g} Hz, a 1 kHz "
+                     "Python controller and plant use up 2 cores: --controller-rate "
+                     f"{c.rate_hz:g} runs single-rate)" if controller_rate is None else ")"))
+    say(f"{scen.name}, law {c.law}, {rates}, {scen.duration:g} s, "
         f"{mode}; ROS_DOMAIN_ID={dom}")
 
     def on_signal(signum, frame):
@@ -578,7 +594,8 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
     fresh = mode == "realtime"      # real time: rows without a command kept, marked
     estimates = bool(sensors)   # the estimate columns after the usual ones (runlog)
     log, rep = runlog.rows_from_messages(records, period, log_every, origin_ns=origin,
-                                         command_fresh=fresh, estimates=estimates)
+                                         command_fresh=fresh, estimates=estimates,
+                                         answer_every=answer_every)
     info["rows"] = rep
     if record:
         try:
@@ -594,7 +611,8 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
                     if recovered else fix["error"] or f"{mcap} was complete"))
             mlog, mrep = runlog.rows_from_messages(
                 runlog.records_from_mcap(mcap, estimates=estimates), period, log_every,
-                origin_ns=origin, command_fresh=fresh, estimates=estimates)
+                origin_ns=origin, command_fresh=fresh, estimates=estimates,
+                answer_every=answer_every)
             info["mcap"] = {"file": str(mcap), "rows": mrep, "recovered": recovered,
                             "same_rows_as_logger": bool(
                                 mlog.shape == log.shape
@@ -642,6 +660,12 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
         elif mode == "realtime" and ps.get("latency_ms"):
             extra = (f", latency p50 {ps['latency_ms']['p50']:.3f} ms, p99 "
                      f"{ps['latency_ms']['p99']:.3f} ms, missed {ps['missed_fraction']:.2e}")
+            if answer_every > 1 and "unanswered" in info["rows"]:
+                # multi-rate: the plant's missed periods include the states not due
+                n = info["rows"].get("rows", len(log))
+                extra += (f" (the controller at {crate:g} Hz answered "
+                          f"{n - info['rows']['unanswered']} of {n} states, every "
+                          f"{_nth(answer_every)} is due)")
         say(f"{len(log)} rows in {wall:.1f} s wall{extra}; wrote {out}/run.csv, summary.json, "
             "run_info.json")
         line = missing_rows_warning(len(log), expected_rows, info["rows"].get("messages", {}),
@@ -691,6 +715,13 @@ def main(argv=None) -> int:
                    help="the plant publishes sensor readings (flexarm/sensors/*) and the "
                         "estimator node turns them into the states the controller reads "
                         "(docs/estimator.md)")
+    p.add_argument("--controller-rate", type=float, metavar="HZ",
+                   help="the controller's rate, a whole number of --rate periods (multi-rate, "
+                        "real time only: the plant drives at --rate, the controller answers "
+                        "every m-th state with its sampled law at its own period; default in "
+                        f"real time: the highest such rate <= {CONTROLLER_RATE_MAX:g} Hz, 500 "
+                        "Hz for a 1 kHz driver, as scripts/soak: a 1 kHz Python controller and "
+                        "plant use up 2 cores; lock-step: --rate)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     if args.csv_from == "mcap" and not args.record:
@@ -719,6 +750,11 @@ def main(argv=None) -> int:
     except ParameterError as exc:
         print(f"run: {exc}", file=sys.stderr)
         return 2
+    if args.controller_rate is not None:     # against the driver's rate of the resolved run
+        why = controller_rate_error(args.controller_rate, scen.controller.rate_hz, args.mode)
+        if why:
+            print(f"run: --controller-rate {args.controller_rate:g}: {why}", file=sys.stderr)
+            return 2
     from ..precheck import checkpoint
     checkpoint()                     # first use: the input is checked (precheck.py)
     from ..sim import preflight
@@ -728,7 +764,7 @@ def main(argv=None) -> int:
     try:
         info = run(scen, args.mode, Path(args.out), every, args.domain_id, args.timeout,
                    args.from_source, args.quiet, record=args.record, csv_source=args.csv_from,
-                   sensors=args.sensors)
+                   sensors=args.sensors, controller_rate=args.controller_rate)
     except OSError as exc:
         # a full disk or an unwritable --out: the nodes are stopped (run's finally), what was
         # recorded is kept; one line instead of a traceback

@@ -15,7 +15,14 @@ run.csv) says whether a command answered it. Where none did (the controller stop
 restarting) the row is kept and marked 0: tau is the torque the plant applied over the period
 from that sample (its next joint_states effort: zero after command_timeout, the held command
 before; the sample's own for the last row), and the desired columns repeat the last desired
-state the controller sent (the first one, before any).
+state the controller sent (the first one, before any). A multi-rate run (``answer_every`` m > 1:
+the controller answers every m-th state, scripts/run --controller-rate) leaves m - 1 states of
+every m unanswered by design; there theta_d and theta_d' of a row between two answered rows at
+most m periods apart are interpolated linearly in t between theta_d of those two (what the
+offline loop logs, the trajectory at every driver tick: `command_path`, to within
+|theta_d''| (m period)^2 / 8, 2e-6 rad for paper-3.2-sine at 100 Hz; repeating the held
+theta_d would add |theta_d'| x up to m - 1 periods of lag to the theta error of those rows),
+while delta_d and delta_d' repeat the last ones sent (the controller's state, held, as offline).
 
 With ``estimates=True`` (scripts/run --sensors) the estimator node's messages
 (`reader.ESTIMATE_TOPICS`) give the columns `observed_loop.ESTIMATE_COLUMNS` of each row,
@@ -53,7 +60,8 @@ _REQUIRED = {k: tuple(f for f, _ in fill) for k, fill in _FILL.items()}
 
 def rows_from_messages(records, period_ns: int, log_every: int = 1,
                        origin_ns: int | None = 0, command_fresh: bool = False,
-                       estimates: bool = False) -> tuple[np.ndarray, dict]:
+                       estimates: bool = False, answer_every: int = 1
+                       ) -> tuple[np.ndarray, dict]:
     """Rows (n, len(simulation.COLUMNS)) sorted by time, and a report.
 
     ``period_ns``: the control period; ``log_every``: keep the samples k with k % log_every == 0
@@ -66,6 +74,8 @@ def rows_from_messages(records, period_ns: int, log_every: int = 1,
     ``estimates``: the `N_ESTIMATE` estimate columns (module docstring) follow the NCOL usual
     ones (before the flag), the layout of `observed_loop.OBSERVED_COLUMNS`; the records of
     `reader.ESTIMATE_TOPICS` among ``records`` are used (and otherwise ignored).
+    ``answer_every``: the controller answers every m-th state (multi-rate, with
+    ``command_fresh``): theta_d of the rows between answers as the module docstring says.
     """
     records = list(records)
     est = [r for r in records if estimate_key(r.topic)] if estimates else []
@@ -96,6 +106,8 @@ def rows_from_messages(records, period_ns: int, log_every: int = 1,
     if command_fresh:
         fresh = answered[keep]
         _fill_unanswered(log, fresh, smp, keep, state)
+        if answer_every > 1:
+            _interpolate_theta_d(log, fresh, stamps[keep], answer_every * period_ns)
         log[:, width] = fresh
         report["unanswered"] = int(np.count_nonzero(~fresh))
     report["rows"] = len(keep)
@@ -163,6 +175,26 @@ def _fill_unanswered(log, fresh, smp, keep, state) -> None:
         last = np.maximum.accumulate(np.where(fresh, np.arange(len(fresh)), -1))
         last = np.where(last < 0, have[0], last)
         log[np.ix_(~fresh, desired)] = log[np.ix_(last[~fresh], desired)]
+
+
+# theta_d and theta_d' (the trajectory's; delta_d, delta_d' are the controller's state)
+_THETA_D = np.r_[13:15, 21:23]
+
+
+def _interpolate_theta_d(log, fresh, stamps, span_ns: int) -> None:
+    """Multi-rate rows no command answered: theta_d, theta_d' linear in t between the answered
+    rows before and after, where those are at most ``span_ns`` apart (module docstring)."""
+    idx = np.arange(len(fresh))
+    prev = np.maximum.accumulate(np.where(fresh, idx, -1))
+    nxt = np.minimum.accumulate(np.where(fresh, idx, len(fresh))[::-1])[::-1]
+    sel = np.flatnonzero(~fresh & (prev >= 0) & (nxt < len(fresh)))
+    if not len(sel):
+        return
+    a, b = prev[sel], nxt[sel]
+    sel, a, b = (v[stamps[b] - stamps[a] <= span_ns] for v in (sel, a, b))
+    w = ((stamps[sel] - stamps[a]) / (stamps[b] - stamps[a]))[:, None]
+    log[np.ix_(sel, _THETA_D)] = (1.0 - w) * log[np.ix_(a, _THETA_D)] \
+        + w * log[np.ix_(b, _THETA_D)]
 
 
 def gaps(log: np.ndarray, period_s: float, log_every: int = 1) -> int:
