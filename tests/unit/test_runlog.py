@@ -108,6 +108,55 @@ def test_realtime_rows_without_a_command_are_kept_and_marked(tmp_path):
     assert (tmp_path / "run.csv").read_text().splitlines()[4].endswith(",0")
 
 
+def test_multirate_rows_between_answers_get_theta_d_of_their_time():
+    """A multi-rate run (answer_every = 2: the controller answers every 2nd state) with the
+    controller silent from sample 5 to 9: between two answers 2 periods apart theta_d and
+    theta_d' are the trajectory's at the row's time (interpolated; sin(w t) with w = 20 rad/s:
+    within w^2 (2 P)^2 / 8 of it, what the offline loop logs at every driver tick), delta_d and
+    delta_d' the last ones sent (the controller's state, held); a longer gap (a stop) and the
+    rows after the last answer keep the last desired state sent, as single-rate."""
+    w = 20.0
+    answered = (0, 2, 4, 10)
+
+    def desired(k):
+        t = k * P * 1e-9
+        pos = np.r_[np.sin(w * t), 2 * np.cos(w * t), [0.1 * k] * 4]
+        vel = np.r_[w * np.cos(w * t), -2 * w * np.sin(w * t), [0.01 * k] * 4]
+        return pos, vel
+    recs = []
+    for k in range(12):
+        for r in _records(k):
+            if r.topic == "desired_state":
+                r = r._replace(position=desired(k)[0], velocity=desired(k)[1])
+            if k not in answered and r.topic in ("desired_state", "/flexarm/effort_command"):
+                continue
+            recs.append(r)
+    log, rep = runlog.rows_from_messages(recs, P, command_fresh=True, answer_every=2)
+    assert rep["rows"] == 12 and rep["unanswered"] == 8
+    np.testing.assert_array_equal(log[:, NCOL], [k in answered for k in range(12)])
+    th_d = np.r_[COL["theta_d1"]:COL["theta_d2"] + 1, COL["dtheta_d1"]:COL["dtheta_d2"] + 1]
+    de_d = np.r_[COL["delta_d11"]:COL["delta_d22"] + 1, COL["ddelta_d11"]:COL["ddelta_d22"] + 1]
+
+    def exact(k):
+        pos, vel = desired(k)
+        return np.r_[pos[:2], vel[:2]]
+    # linear interpolation over h = 2 P: within max|f''| h^2 / 8 per column
+    bound = np.array([w ** 2, 2 * w ** 2, w ** 3, 2 * w ** 3]) * (2 * P * 1e-9) ** 2 / 8
+    for k in (1, 3):                                        # between answers 2 periods apart
+        assert np.all(np.abs(log[k, th_d] - exact(k)) <= bound)
+        assert np.abs(log[k, th_d[0]] - log[k - 1, th_d[0]]) > 10 * bound[0]   # not the held one
+        np.testing.assert_array_equal(log[k, de_d], log[k - 1, de_d])        # held
+    for k in (5, 6, 7, 8, 9, 11):                           # a stop, and after the last answer
+        last = 4 if k < 10 else 10
+        np.testing.assert_array_equal(log[k, th_d], log[last, th_d])
+        np.testing.assert_array_equal(log[k, de_d], log[last, de_d])
+    for k in answered:                                      # answered rows: what was sent
+        np.testing.assert_array_equal(log[k, th_d], exact(k))
+    # single-rate (the default): the held desired state everywhere, as before
+    single, _ = runlog.rows_from_messages(recs, P, command_fresh=True)
+    np.testing.assert_array_equal(single[1, th_d], single[0, th_d])
+
+
 def _estimate_records(k, x, cov):
     """The estimator node's three messages of sample k (through their CDR, as recorded)."""
     s = k * P
