@@ -1,6 +1,6 @@
 """ros2 launch flexarm_tools flexarm.launch.py [scenario:=NAME|PATH] [mode:=lockstep|realtime]
 [rate:=HZ] [discretization:=direct|sampled] [law:=3.1|3.2] [duration:=S] [out:=DIR]
-[record:=false|true] [domain_id:=N] [sensors:=NAME|FILE]
+[record:=false|true] [domain_id:=N] [sensors:=NAME|FILE] [controller_rate:=HZ]
 
 The plant and the controller (and, with record:=true, the recorder) for a regular ROS 2 Jazzy
 install, with the arguments of scripts/run (an empty value or 0 = the scenario's, as an option
@@ -11,6 +11,9 @@ when the plant finishes its `duration`: the plant's exit shuts the launch down, 
 controller and the recorder (SIGINT, clean). ROS_DOMAIN_ID: domain_id:=N, else the exported one,
 else ROS's default 0. sensors:=ideal|realistic|FILE: the plant publishes sensor readings and
 the estimator node turns them into the states the controller reads (as scripts/run --sensors).
+controller_rate:=HZ: the controller slower than the plant (multi-rate, real time only; its
+``rate`` parameter), as scripts/run --controller-rate, with its default (in real time the
+highest rate <= 500 Hz that is a whole number of plant periods) and its check.
 
 There is no ros2 launch on PyPI, so this file cannot run in the pip-only setup: scripts/run is
 the tested launcher with the same nodes and parameters (tests/unit/test_launch_file.py expands
@@ -44,6 +47,9 @@ ARGUMENTS = (
     ('domain_id', '', 'ROS_DOMAIN_ID of the nodes (empty: the exported one, else 0)', None),
     ('sensors', '', 'sensor file (ideal, realistic or a YAML path): run the controller on the '
      'estimator\'s states (empty: on the true state)', None),
+    ('controller_rate', '', 'the controller\'s rate in Hz, a whole number of plant periods '
+     '(multi-rate, real time only; empty: scripts/run\'s default, in real time the highest '
+     'such rate <= 500 Hz, in lock-step the plant\'s rate)', None),
 )
 
 
@@ -58,7 +64,8 @@ def _nodes(context):
     """The nodes for the given arguments (scripts/run's resolution and parameters)."""
     from flexarm_msgs_cfg import contract
     from flexarm_msgs_cfg.scenario import load_scenario
-    from flexarm_tools.ops.launcher import write_params
+    from flexarm_tools.ops.launcher import (controller_rate_error, controller_rate_for,
+                                            write_params)
     from flexarm_tools.sim.observer import make_observer
     from flexarm_tools.recording.runfiles import write_scenario
 
@@ -68,6 +75,15 @@ def _nodes(context):
         duration=_number('duration', arg['duration']) if arg['duration'] else None,
         rate_hz=_number('rate', arg['rate']) if arg['rate'] else None,
         discretization=arg['discretization'] or None, law=arg['law'] or None)
+    # the controller's rate: scripts/run's default and check (the plant keeps the rate)
+    rate = scen.controller.rate_hz
+    crate = controller_rate_for(arg['mode'], rate, _number('controller_rate',
+                                                           arg['controller_rate'])
+                                if arg['controller_rate'] else None)
+    why = controller_rate_error(crate, rate, arg['mode'], rate_name='rate')
+    if why:
+        raise ValueError(f"launch argument controller_rate:={arg['controller_rate'] or crate!r}: "
+                         f"{why}")
     sensors = arg['sensors'] or None
     if sensors:
         make_observer(sensors, scen)     # the file and its observability, before any node
@@ -76,7 +92,8 @@ def _nodes(context):
     out.mkdir(parents=True, exist_ok=True)
     params = out / 'params.yaml'
     # the plant starts when the controller and (when recording) the recorder subscribe
-    write_params(params, scen, arg['mode'], {'min_subscribers': 2 if record else 1}, sensors)
+    write_params(params, scen, arg['mode'], {'min_subscribers': 2 if record else 1}, sensors,
+                 crate)
     scenario_file = write_scenario(out, scen)
 
     actions = []

@@ -47,7 +47,7 @@ API = {
 RUN_OPTION = {"scenario": "--scenario", "mode": "--mode", "rate": "--rate",
               "discretization": "--discretization", "law": "--law", "duration": "--duration",
               "out": "--out", "record": "--no-record", "domain_id": "--domain-id",
-              "sensors": "--sensors"}
+              "sensors": "--sensors", "controller_rate": "--controller-rate"}
 # scripts/run options that only concern the launcher itself (run.csv, its own supervision)
 LAUNCHER_ONLY = {"--log-rate", "--timeout", "--from-source", "--csv-from", "--quiet",
                  "--strict", "--no-preflight"}
@@ -210,8 +210,47 @@ def test_sensors_put_the_estimator_between_plant_and_controller(launch_module, t
     assert got == yaml.safe_load(ref_file.read_text())
 
 
+def _rates(tmp_path) -> tuple[float, float]:
+    """(plant rate, controller rate) of the params.yaml the launch wrote."""
+    got = yaml.safe_load((tmp_path / "run" / "params.yaml").read_text())
+    return (got["flexarm_plant"]["ros__parameters"]["rate"],
+            got["flexarm_controller"]["ros__parameters"]["rate"])
+
+
+@pytest.mark.parametrize("given, rates", [
+    # real time at 1 kHz without controller_rate: scripts/run's default, the controller at
+    # 500 Hz (a 1 kHz Python controller and plant use up 2 cores), the plant keeps 1 kHz
+    ({"mode": "realtime", "rate": "1000"}, (1000.0, 500.0)),
+    ({"mode": "realtime", "rate": "1000", "controller_rate": "100"}, (1000.0, 100.0)),
+    ({"mode": "realtime", "rate": "250"}, (250.0, 250.0)),        # slow enough: single-rate
+    ({"mode": "lockstep", "rate": "1000"}, (1000.0, 1000.0)),      # lock-step: single-rate
+    ({"mode": "lockstep", "rate": "1000", "controller_rate": "1000"}, (1000.0, 1000.0)),
+])
+def test_controller_rate_reaches_the_controller_as_with_scripts_run(launch_module, tmp_path,
+                                                                    given, rates):
+    expand(launch_module, tmp_path, scenario="paper-3.2-sine", discretization="sampled",
+           **given)
+    assert _rates(tmp_path) == rates
+    got = yaml.safe_load((tmp_path / "run" / "params.yaml").read_text())
+    ref_file = tmp_path / "ref.yaml"
+    launcher.write_params(ref_file, load_scenario("paper-3.2-sine").with_overrides(
+        rate_hz=float(given["rate"]), discretization="sampled"), given["mode"],
+        {"min_subscribers": 1}, None,
+        launcher.controller_rate_for(given["mode"], float(given["rate"]),
+                                     float(given["controller_rate"])
+                                     if "controller_rate" in given else None))
+    assert got == yaml.safe_load(ref_file.read_text())
+
+
 @pytest.mark.parametrize("given, why", [
     ({"rate": "fast"}, "rate:='fast'"),
+    ({"mode": "realtime", "rate": "1000", "controller_rate": "300"},
+     "controller_rate:='300': must be a whole number of rate periods"),
+    ({"mode": "realtime", "rate": "250", "controller_rate": "500"},
+     "controller_rate:='500'.*at most rate 250"),
+    ({"mode": "lockstep", "rate": "1000", "controller_rate": "500"},
+     "controller_rate:='500'.*only in real time"),
+    ({"mode": "realtime", "controller_rate": "slow"}, "controller_rate:='slow'"),
     ({"duration": "-1"}, "duration"),
     ({"domain_id": "300"}, "domain_id"),
     ({"scenario": "no-such-scenario"}, "no-such-scenario"),
