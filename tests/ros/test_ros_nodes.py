@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from flexarm_msgs_cfg.scenario import load_scenario
 from flexarm_tools.ops import lifetime  # children that die with the test process
@@ -247,6 +248,53 @@ def test_realtime_tracks(repo_root, ros_domain_id, tmp_path):
     # it converges (offline: 0.14 of the initial error at 2 s; the time column is ROS time,
     # which runs ahead of the simulated time by the machine's stalls)
     assert err[-1] < 0.4 * theta_err0, err[-1]
+    assert np.all(err[log[:, 0] > 0.5] < theta_err0), err.max()   # no overshoot past the start
+    assert np.abs(log[:, 3:7]).max() < 0.2                       # elastic coordinates bounded
+
+
+def test_realtime_multirate_run_tracks(repo_root, ros_domain_id, tmp_path):
+    """scripts/run --controller-rate (issue 8 multi-rate): 2 s of paper-3.1-constant, the plant
+    (driver) at RT_RATE, the controller at half of it, sampled law at its own period, the
+    feedback command evaluated by the driver at every tick. The controller answers about every
+    2nd state (never more often: its rate), every state is a row of run.csv (the others marked
+    command_fresh = 0), and the arm follows the step as single-rate does (the bounds of
+    test_realtime_tracks; offline at 250/125 Hz with one period of delay, scripts/simulate
+    --command feedback --controller-rate 125 --delay-periods 1: 0.14 of the initial error at
+    2 s, elastic coordinates up to 0.154 m)."""
+    out = tmp_path / "mr"
+    half = RT_RATE / 2
+    r = subprocess.run(["bash", str(repo_root / "scripts" / "run"), "--scenario",
+                        "paper-3.1-constant", "--mode", "realtime", "--rate", repr(RT_RATE),
+                        "--controller-rate", repr(half), "--discretization", "sampled",
+                        "--duration", "2", "--out", str(out), "--domain-id", str(ros_domain_id)],
+                       capture_output=True, text=True, timeout=600)
+    info = json.loads((out / "run_info.json").read_text())
+    st = info["plant_stats"]
+    log = np.loadtxt(out / "run.csv", delimiter=",", skiprows=1, ndmin=2)
+    fresh = log[:, -1] if len(log) else np.zeros(0)
+    n_states = len(log)
+    if r.returncode != 0 and "positive definite" in st.get("error", ""):
+        if fresh.sum() < 0.4 * n_states or st.get("rebases", 0) > 20:
+            pytest.skip(f"machine too loaded for {RT_RATE:g} Hz real time: {fresh.sum():g} of "
+                        f"{n_states} states answered, rebases {st.get('rebases')}, latency "
+                        f"{st.get('latency_ms')}; the arm diverged: {st['error']}")
+    assert r.returncode == 0, r.stderr
+    assert "controller at" in r.stderr and "answers every 2nd state" in r.stderr, r.stderr
+    assert info["controller_rate_hz"] == half and info["controller_answers_every"] == 2
+    params = yaml.safe_load((out / "params.yaml").read_text())
+    assert params["flexarm_plant"]["ros__parameters"]["rate"] == RT_RATE
+    assert params["flexarm_controller"]["ros__parameters"]["rate"] == half
+    assert st["completed"] and st["periods"] == rt_samples(2.0)
+    # every state a row (none dropped), the controller's answers marked
+    assert n_states == rt_samples(2.0) + 1 == info["expected_rows"]
+    assert np.all(np.isfinite(log)) and np.all(np.diff(log[:, 0]) > 0)
+    answered = int(fresh.sum())
+    assert answered <= n_states // 2 + 1, answered            # at its own rate, no faster
+    assert answered >= 0.4 * n_states, answered               # about half of the states
+    theta_err0 = abs(log[0, 1] - log[0, 13])                     # 45 degrees
+    assert theta_err0 == pytest.approx(np.pi / 4)
+    err = np.abs(log[:, 1:3] - log[:, 13:15]).max(axis=1)        # |theta - theta_d|
+    assert err[-1] < 0.4 * theta_err0, err[-1]                   # it converges
     assert np.all(err[log[:, 0] > 0.5] < theta_err0), err.max()   # no overshoot past the start
     assert np.abs(log[:, 3:7]).max() < 0.2                       # elastic coordinates bounded
 
