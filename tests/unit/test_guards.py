@@ -171,3 +171,51 @@ def test_deactivate_holds_until_reset():
     assert s.tick(100 * MS) == ""
     s.reset()
     assert s.observe(11 * MS, Q, QD, 11 * MS) == "resume"
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_what_the_guard_takes_the_driver_buffers(seed):
+    """`PlantInput.take` / `take_feedback` hand the `DriverTick` only what the `CommandGuard`
+    accepted and do not look at the driver's answer. That is sound because the driver's checks
+    are the guard's or weaker: the same kind rule (`accept`), the same `FeedbackCommand.check`,
+    an effort the guard validated (2 finite values) and a stamp the guard found no older than
+    the newest it accepted, which bounds every stamp the driver was offered (its reset after
+    set_active only forgets). Random real-time traffic (stamps going back and repeating, both
+    kinds, unstamped arrays, torque toggled, ticks): every command the guard counts as taken
+    is buffered by the driver, which rejects none of them."""
+    import numpy as np
+    from flexarm_msgs_cfg.feedback import FeedbackCommand
+    rng = np.random.default_rng(seed)
+    g = CommandGuard(J, (20.0, 10.0), 10 * MS)
+    drv = DriverTick((20.0, 10.0), hold_timeout_ns=100 * MS, ramp_time_ns=50 * MS)
+    inp = PlantInput(g, drv, lockstep=False)
+    now, stamp, taken = 0, 0, 0
+    for _ in range(3000):
+        now += int(rng.integers(0, 2 * MS))
+        stamp = max(0, stamp + int(rng.integers(-3, 5)) * MS)     # back, repeated, forward
+        op = rng.choice(["effort", "array", "feedback", "tick", "toggle"],
+                        p=[0.3, 0.1, 0.3, 0.27, 0.03])
+        before = (dict(drv.rejected), sum(drv.accepted.values()), g.accepted)
+        if op == "effort":
+            ok, why = inp.take(J, rng.normal(0, 15, 2).tolist(), stamp, now)
+        elif op == "array":      # unstamped: taken as answering the newest state published
+            ok, why = inp.take(None, rng.normal(0, 15, 2).tolist(), None, now,
+                               last_state_ns=stamp)
+        elif op == "feedback":
+            ok, why = inp.take_feedback(FeedbackCommand.from_arrays(
+                stamp, rng.normal(0, 5, 2), rng.normal(0, 1, 12), rng.normal(0, 1, (2, 12)),
+                rng.normal(0, 1, 2)), now)
+        elif op == "tick":
+            inp.tick(now, np.zeros(12), stamp)
+            continue
+        else:
+            inp.set_active(not inp.active, now)
+            continue
+        assert drv.rejected == before[0], (op, stamp, drv.last_rejection)
+        if ok:
+            taken += 1
+            assert sum(drv.accepted.values()) == before[1] + 1 and g.accepted == before[2] + 1
+        else:
+            assert sum(drv.accepted.values()) == before[1]
+    assert taken > 300 and g.rejected["stale"] > 100          # both outcomes exercised
+    assert g.accepted == sum(drv.accepted.values())
