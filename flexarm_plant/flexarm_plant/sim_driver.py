@@ -12,6 +12,15 @@ in force from its tick on does not answer the sample just before (an older one i
 Lock-step: the answer to x_k is offered at tick k and applied over [t_k, t_k+1] (bypassing
 arrival times), so a run equals the offline simulator to the bit.
 
+One tick is three pieces, the same in every driver of it: `take_sample` (sample k: the newest
+stamp, in sensor mode the readings and the driver's estimate), `choose` (the torque from this
+tick on: `PlantInput.tick`, i.e. `DriverTick.tick` on ``x_driver``) and `step`/`advance` (one
+period of `Plant.step` with it). Real time (`sampled` + `advance`, paced by `tick.run_ticks`):
+the torque is chosen at the sample, before any answer to it can arrive. Lock-step
+(`run_lockstep`): sample, wait for the answer, `choose`, step. The offline command path
+(flexarm_tools.sim.command_path) runs these pieces under `run_ticks` with a simulated clock: sample,
+the in-process controller's answer offered at its drawn arrival time, `choose`, step.
+
 Sensor mode (``sensing``, a `driver_estimate.DriverEstimate`): at each sample the driver's
 sensors read the arm, their readings that have arrived are kept for publication (`take_readings`)
 and go to the driver's own estimator with the torque it applied; the command in force is then
@@ -29,7 +38,8 @@ from flexarm_msgs_cfg import contract
 from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.robot import JOINT_NAMES
 from flexarm_plant.command_guard import CommandGuard, PlantInput
-from flexarm_plant.driver import DEFAULT_HOLD_TIMEOUT, DEFAULT_RAMP_TIME, DriverTick
+from flexarm_plant.driver import (DEFAULT_CLOCK_HORIZON, DEFAULT_HOLD_TIMEOUT, DEFAULT_RAMP_TIME,
+                                  DriverTick)
 from flexarm_plant.driver_estimate import DriverEstimate, DriverEstimateError
 from flexarm_plant.plant import Plant, PlantError
 from flexarm_plant.tick import Histogram, LatencyTracker, TickClock
@@ -91,7 +101,8 @@ class SimulatedDriver:
                  created_ns: int = 0, start_ns: int = 0, accept: str = "both",
                  hold_timeout_s: float = DEFAULT_HOLD_TIMEOUT,
                  ramp_time_s: float = DEFAULT_RAMP_TIME,
-                 effort_hold_timeout_s: float | None = None, sensing=None):
+                 effort_hold_timeout_s: float | None = None, sensing=None,
+                 clock_horizon_s: float | None = DEFAULT_CLOCK_HORIZON):
         self.plant = plant
         self.x = np.ascontiguousarray(x0, float).copy()
         self.dt_ns, self.dt, self.nsteps = dt_ns, dt_ns * 1e-9, nsteps
@@ -106,7 +117,9 @@ class SimulatedDriver:
         self.driver = DriverTick(tuple(effort_limit), accept=accept,
                                  hold_timeout_ns=int(round(hold_timeout_s * 1e9)),
                                  ramp_time_ns=int(round(ramp_time_s * 1e9)),
-                                 lockstep=not realtime, **extra)
+                                 lockstep=not realtime, clock_horizon_ns=None
+                                 if clock_horizon_s is None else int(round(clock_horizon_s * 1e9)),
+                                 **extra)
         self.input = PlantInput(guard, self.driver, lockstep=not realtime, active=active,
                                 created_ns=created_ns)
         self.tau_applied = np.zeros(2)    # over the period that ends at the newest sample
@@ -115,6 +128,7 @@ class SimulatedDriver:
         self.k = 0                        # samples taken
         self.error = ""
         self.last_stamp = 0               # stamp of the newest sample
+        self._prev_stamp = 0              # ... and of the one before it
         self.spent_ns = {}                # lock-step: wall time per part of a step, summed
         self.published = self.republished = 0   # joint_states (= elastic_states) messages
         self.sensing = sensing            # sensor mode: the driver's sensors and estimate
@@ -185,7 +199,7 @@ class SimulatedDriver:
         """Lock-step: the answer to the sample ``stamp_ns`` (taken) applied over one period."""
         if self.error:
             return False
-        return self.step(self.input.tick(stamp_ns, self.x_driver, stamp_ns), stamp_ns * 1e-9)
+        return self.step(self.choose(stamp_ns, stamp_ns), stamp_ns * 1e-9)
 
     def run_lockstep(self, publish, wait_answer, between=lambda: None,
                      clock=time.perf_counter_ns) -> None:
@@ -222,19 +236,30 @@ class SimulatedDriver:
             return False
         return self.step(self.tau_next, (k - 1) * self.dt)
 
+    def take_sample(self, k: int, stamp_ns: int) -> None:
+        """Sample k is taken, stamped ``stamp_ns``: the newest sample; in sensor mode its
+        readings and the driver's estimate of it (an estimator failure: `error`)."""
+        self.k = k
+        self._prev_stamp, self.last_stamp = self.last_stamp, stamp_ns
+        self._sense(stamp_ns)
+
+    def choose(self, now_ns: int, stamp_ns: int) -> np.ndarray:
+        """The torque from this tick on (``tau_next``): the command in force at the driver's
+        clock ``now_ns``, evaluated on ``x_driver`` at the sample's stamp (`PlantInput.tick`)."""
+        self.tau_next = self.input.tick(now_ns, self.x_driver, stamp_ns)
+        return self.tau_next
+
     def sampled(self, k: int, stamp_ns: int, deadline_ns: int, mono_ns: int) -> bool:
         """Sample k is taken, stamped ``stamp_ns`` (its publication follows); real time: the
         torque from this tick on. Returns whether the command timeout began at this tick."""
-        self.k = k
-        prev, self.last_stamp = self.last_stamp, stamp_ns
-        self._sense(stamp_ns)
+        self.take_sample(k, stamp_ns)
         if not self.realtime:
             return False
         now = self.ticks.local(mono_ns)
         self.input.guard.sample(stamp_ns, now)
         self.latency.published(stamp_ns, deadline_ns, mono_ns)
-        self.tau_next = self.input.tick(now, self.x_driver, stamp_ns)
-        if k and self.driver.active_stamp_ns != prev:
+        self.choose(now, stamp_ns)
+        if k and self.driver.active_stamp_ns != self._prev_stamp:
             self.missed += 1              # not the answer to sample k - 1: an older one held
         return self.input.entered_timeout
 

@@ -1,5 +1,6 @@
 """The offline loop: streamed rows equal the in-memory log, memory stays bounded, absurd runs are
 refused with the memory or clock they would need."""
+import math
 import tracemalloc
 
 import numpy as np
@@ -60,3 +61,53 @@ def test_absurd_runs_are_refused_with_what_they_would_need(monkeypatch):
     monkeypatch.setattr(simulation, "memory_available", lambda: 1 << 30)
     with pytest.raises(ParameterError, match=r"would need 4\.32 GB in memory"):
         simulate(_scenario(20_000_000 / 1000 - 0.001))   # 20e6 rows of 216 bytes
+
+
+def _table(scen):
+    """``scen`` with theta_d a table (the sine of paper-3.2-sine sampled every 20 ms, rates
+    from finite differences): the third compiled trajectory kind."""
+    from dataclasses import replace
+    from flexarm_msgs_cfg.scenario import TrajectorySpec
+    t = np.arange(0.0, 1.0, 0.02)
+    theta = np.column_stack([-np.pi / 2 + 0.17 * np.sin(t), 0.17 * np.sin(2 * t)])
+    return replace(scen, trajectory=TrajectorySpec("table", t=t, theta=theta))
+
+
+@pytest.mark.parametrize("command", ["effort", "feedback"])
+@pytest.mark.parametrize("name,law,discretization,table", [
+    ("paper-3.1-constant", "3.1", "direct", False),
+    ("paper-3.2-sine", "3.2", "sampled", False),
+    ("paper-3.2-sine", "3.2", "direct", True)])
+def test_the_compiled_loop_is_the_python_loop_with_no_latency(name, law, discretization, table,
+                                                              command):
+    """`simulation._loop` is the compiled form of the one loop: the Python loop
+    (`run_command_path`: `SimulatedDriver`'s sample, `DriverTick.tick`, `Plant.step` under
+    `run_ticks`) with no delay, one rate and the true state gives the same log to the bit, over
+    300 samples of each law, discretization (direct at 10 kHz, where it is stable, SPEC 7) and
+    compiled trajectory kind; a feedback command
+    evaluated by the driver at its own x0 and t0 is its tau0, so it gives that log too."""
+    from flexarm_tools.sim.command_path import CommandPath, run_command_path
+    rate = 10000.0 if discretization == "direct" else 1000.0
+    scen = load_scenario(name).with_overrides(law=law, discretization=discretization,
+                                              rate_hz=rate, duration=299 / rate)
+    scen = _table(scen) if table else scen
+    for log_every in (1, 7):
+        ref = simulate(scen, log_every=log_every)
+        got = run_command_path(scen, CommandPath(command=command), log_every=log_every)
+        assert ref.error == got.error == "" and len(ref.log) == (299 // log_every) + 1
+        assert got.log.tobytes() == ref.log.tobytes()
+        assert got.controller_samples == got.driver["accepted_" + command] == 300
+
+
+def test_the_compiled_loop_stops_where_the_python_loop_stops():
+    """A run that leaves the model's valid region: both loops keep the same rows up to the
+    plant's stop and both name it (the runaway bound of the command path set aside)."""
+    from flexarm_tools.sim.command_path import CommandPath, run_command_path
+    scen = load_scenario("paper-3.2-constant").with_overrides(duration=0.5, rate_hz=2000,
+                                                              discretization="direct")
+    ref = simulate(scen)
+    got = run_command_path(scen, CommandPath(runaway_theta_error=math.inf,
+                                             runaway_speed=math.inf))
+    assert "not positive definite" in ref.error and "not positive definite" in got.error
+    assert got.error.startswith("plant stopped at t = ") and got.ran_away
+    assert 0 < len(got.log) < 1001 and got.log.tobytes() == ref.log.tobytes()

@@ -1,10 +1,16 @@
 """Offline simulation: plant and controller in one process, zero-order-hold torque.
 
-The offline driver of the two core calls (ARCHITECTURE.md): ``plant.step`` and
-``controller.update``. For compiled trajectories the whole loop runs compiled (`_loop`): per
-sample it calls `traj_eval`, `law.controller_step` and `kernels.plant_step`, the compiled steps
-that `Controller.update` and `Plant.step` are thin wrappers of, so a lock-step ROS run reproduces
-an offline run to the bit.
+The fast path of the one loop (docs/architecture.md, "One loop"). The loop in Python is
+`command_path.run_command_path`: per tick `SimulatedDriver` (the plant node's driver: sample,
+`DriverTick`, `Plant.step`) under `tick.run_ticks`, the controller's answer in between. With
+no delay, one rate, plain effort and the true state that loop is: sample k, ``tau =
+Controller.update(t_k, x_k)`` applied at once, log row, ``x_k+1 = Plant.step(x_k, tau, h)``.
+`_loop` is that loop compiled: per sample `traj_eval`, `law.controller_step` and
+`kernels.plant_step`, the compiled functions `Controller.update` and `Plant.step` are thin
+wrappers of (no Python per sample; no latency, hold or ramp to model). It is held to the Python
+loop bit for bit (tests/unit/test_simulation.py, tests/unit/test_latency.py), and lock-step ROS
+runs to it (tests/unit/test_tick.py, tests/ros/test_ros_equivalence.py). A scenario's
+trajectory is always compiled (constant, sine, table), so there is no Python twin here.
 
 Time is kept in integer nanoseconds (t_k = k * period_ns), the way ROS stamps carry it, and
 converted with ``t_ns * 1e-9`` on both sides.
@@ -19,13 +25,13 @@ from dataclasses import dataclass
 import numpy as np
 from flexarm_msgs_cfg.jit import njit
 
-from flexarm_controller.controller import Controller, ControllerError
+from flexarm_controller.controller import Controller
 from flexarm_controller.law import controller_step
 from flexarm_controller.trajectories import trajectory_from_spec, traj_eval
 from flexarm_msgs_cfg.kernels import N, OK, plant_step, status_text
 from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.scenario import Scenario
-from flexarm_plant.plant import Plant, PlantError, substeps_for
+from flexarm_plant.plant import Plant, substeps_for
 
 CSV_COLUMNS = ("t theta1 theta2 delta11 delta12 delta21 delta22 dtheta1 dtheta2 ddelta11 ddelta12 "
                "ddelta21 ddelta22 theta_d1 theta_d2 delta_d11 delta_d12 delta_d21 delta_d22 "
@@ -156,14 +162,11 @@ def simulate(scenario: Scenario, log_every: int = 1, progress: bool = False,
     while done < nsteps and not error:
         n = min(chunk, nsteps - done)
         buf = log[done // log_every:] if sink is None else log
-        if ctrl.trajectory.compiled:
-            status, who, j = _loop(plant.model.kernel, nsub, ctrl.model.kernel, ctrl.gains,
-                                   ctrl.state, ctrl.trajectory.spec, x, done, n, dt_ns,
-                                   log_every, buf, plant.work, ctrl.work, ctrl.out)
-            if status != OK:
-                error = _error_text(status, who, done + j, dt_ns, x)
-        else:
-            error = _python_loop(plant, ctrl, x, done, n, dt_ns, log_every, buf)
+        status, who, j = _loop(plant.model.kernel, nsub, ctrl.model.kernel, ctrl.gains,
+                               ctrl.state, ctrl.trajectory.spec, x, done, n, dt_ns, log_every,
+                               buf, plant.work, ctrl.work, ctrl.out)
+        if status != OK:
+            error = _error_text(status, who, done + j, dt_ns, x)
         done += n
         if sink is not None:
             rows = buf[~np.isnan(buf[:, 0])]
@@ -186,8 +189,9 @@ PLANT, CONTROLLER = 1, 2     # who stopped a run (`_loop`)
 def _loop(plant_model, nsub, ctrl_model, gains, state, spec, x, k0, nsteps, dt_ns, log_every,
           log, plant_work, ctrl_work, out):
     """The compiled offline loop over samples k0 ... k0 + nsteps - 1 (``x`` and the controller
-    state advanced in place): per sample what `Controller.update` and `Plant.step` do.
-    Returns (status, who, samples done): a kernels.Status code, PLANT or CONTROLLER."""
+    state advanced in place): per sample what `Controller.update` and `Plant.step` do, in the
+    order of the Python loop with no latency (`command_path.run_command_path`). Returns
+    (status, who, samples done): a kernels.Status code, PLANT or CONTROLLER."""
     xn = np.empty(2 * N)
     traj = np.empty(6)
     dt = dt_ns * 1e-9
@@ -208,31 +212,6 @@ def _loop(plant_model, nsub, ctrl_model, gains, state, spec, x, k0, nsteps, dt_n
         for i in range(2 * N):
             x[i] = xn[i]
     return OK, 0, nsteps
-
-
-def _python_loop(plant, ctrl, x, k0, nsteps, dt_ns, log_every, log) -> str:
-    """The same loop in Python (samples k0 ... k0 + nsteps - 1, ``x`` advanced in place), for
-    trajectories given as Python functions. Returns the stop reason, "" if none."""
-    dt = dt_ns * 1e-9
-    r = 0
-    for k in range(k0, k0 + nsteps):
-        t = (k * dt_ns) * 1e-9
-        try:
-            tau, _, q_d, q_dot_d = ctrl.update(t, x[:N], x[N:])
-        except ControllerError as exc:
-            return f"controller stopped at t = {t:.6f} s: {exc}"
-        if k % log_every == 0:
-            log[r, 0] = t
-            log[r, 1:13] = x
-            log[r, 13:19] = q_d
-            log[r, 19:21] = tau
-            log[r, 21:27] = q_dot_d
-            r += 1
-        try:
-            x[:] = plant.step(x, tau, dt)
-        except PlantError as exc:   # the run stops, the log so far is kept
-            return f"plant stopped at t = {t:.6f} s: {exc}"
-    return ""
 
 
 def _error_text(status, who, k, dt_ns, x) -> str:
