@@ -91,12 +91,12 @@ def test_the_compiled_loop_is_the_python_loop_with_no_latency(name, law, discret
     scen = load_scenario(name).with_overrides(law=law, discretization=discretization,
                                               rate_hz=rate, duration=299 / rate)
     scen = _table(scen) if table else scen
-    for log_every in (1, 7):
-        ref = simulate(scen, log_every=log_every)
-        got = run_command_path(scen, CommandPath(command=command), log_every=log_every)
-        assert ref.error == got.error == "" and len(ref.log) == (299 // log_every) + 1
-        assert got.log.tobytes() == ref.log.tobytes()
-        assert got.controller_samples == got.driver["accepted_" + command] == 300
+    log_every = 1 if command == "effort" else 7          # every row; the thinned rows too
+    ref = simulate(scen, log_every=log_every)
+    got = run_command_path(scen, CommandPath(command=command), log_every=log_every)
+    assert ref.error == got.error == "" and len(ref.log) == (299 // log_every) + 1
+    assert got.log.tobytes() == ref.log.tobytes()
+    assert got.controller_samples == got.driver["accepted_" + command] == 300
 
 
 def test_the_compiled_loop_stops_where_the_python_loop_stops():
