@@ -92,6 +92,9 @@ def test_bad_scenario_file_before_the_setup(fresh, tmp_path):
 @pytest.mark.parametrize("cmd, args, words", [
     ("run", ["--scenario", "paper-3.2-sine", "--timeout", "-1", "--out", "{tmp}/r"],
      ["--timeout", "-1"]),
+    ("run", ["--scenario", "paper-3.2-sine", "--mode", "realtime", "--rate", "1000",
+             "--controller-rate", "300", "--out", "{tmp}/r"],
+     ["--controller-rate 300", "whole number of --rate periods"]),
     ("demo", ["--duration", "nan"], ["--duration", "nan"]),
     ("sweep", ["--scenario", "{tmp}/s.yaml", "--param", "eps=1e-6", "--out", "{tmp}/s"],
      ["s.yaml:4", "scenario.controler"]),

@@ -688,6 +688,15 @@ def missing_rows_warning(rows: int, expected: int, received: dict, source: str) 
             "known limits')")
 
 
+def _controller_rate_refusal(args, rate: float) -> int | None:
+    """2 (after the one line) if --controller-rate cannot serve a driver at ``rate``."""
+    why = controller_rate_error(args.controller_rate, rate, args.mode)
+    if why:
+        print(f"run: --controller-rate {args.controller_rate:g}: {why}", file=sys.stderr)
+        return 2
+    return None
+
+
 def main(argv=None) -> int:
     from ..sim.cli_simulate import resolve, scenario_arguments
     p = argparse.ArgumentParser(
@@ -740,6 +749,18 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"run: {exc}", file=sys.stderr)
         return 2
+    if args.controller_rate is not None and args.rate is not None:
+        # against --rate before the scenario is loaded (a first use judges this without the
+        # setup); an invalid --rate is left to the scenario's check, which names it
+        from flexarm_msgs_cfg.scenario import check_rate
+        try:
+            check_rate(args.rate, "--rate")
+        except ParameterError:
+            pass
+        else:
+            refused = _controller_rate_refusal(args, args.rate)
+            if refused:
+                return refused
     try:
         if args.sensors:
             load_sensors(args.sensors)
@@ -751,10 +772,9 @@ def main(argv=None) -> int:
         print(f"run: {exc}", file=sys.stderr)
         return 2
     if args.controller_rate is not None:     # against the driver's rate of the resolved run
-        why = controller_rate_error(args.controller_rate, scen.controller.rate_hz, args.mode)
-        if why:
-            print(f"run: --controller-rate {args.controller_rate:g}: {why}", file=sys.stderr)
-            return 2
+        refused = _controller_rate_refusal(args, scen.controller.rate_hz)
+        if refused:
+            return refused
     from ..precheck import checkpoint
     checkpoint()                     # first use: the input is checked (precheck.py)
     from ..sim import preflight
