@@ -49,6 +49,7 @@ from flexarm_plant.sim_driver import SimulatedDriver
 from flexarm_plant.tick import run_ticks
 
 from .latency import LatencyModel
+from .observed_loop import ESTIMATE_COLUMNS, STD_INDEX
 from .observer import TrueStateObserver
 from .simulation import NCOL, RunResult, build, period_ns
 
@@ -139,10 +140,12 @@ class _ObservedSensing:
 
 def run_command_path(scenario: Scenario, path: CommandPath, observer=None, driver_observer=None,
                      log_every: int = 1, progress: bool = False,
-                     controller_model=None) -> PathResult:
+                     controller_model=None, log_estimate: bool = False) -> PathResult:
     """Run a scenario through the command path; one log row (simulation.COLUMNS) per
     ``log_every`` driver ticks: the true state, theta_d and delta_d in force, the torque
-    applied. A run that leaves the stable region ends early (``ran_away``, ``error``).
+    applied; ``log_estimate``: then `observed_loop.ESTIMATE_COLUMNS`, the estimate the controller
+    answered last and the observer's standard deviations (0 without a covariance). A run that
+    leaves the stable region ends early (``ran_away``, ``error``).
 
     The driver side is the plant node's: a `SimulatedDriver` (real-time rules: arrival times,
     hold, ramp) paced by `tick.run_ticks` on a simulated clock (driver clock = stamp = k *
@@ -166,7 +169,8 @@ def run_command_path(scenario: Scenario, path: CommandPath, observer=None, drive
     delays = path.latency.sampler(dp)
     predict_ticks = int(round(path.latency.delay_periods)) if path.predict else 0
     obs = TrueState() if observer is None else observer
-    log = np.full(((nsteps - 1) // log_every + 1, NCOL), np.nan)
+    width = NCOL + (len(ESTIMATE_COLUMNS) if log_estimate else 0)
+    log = np.full(((nsteps - 1) // log_every + 1, width), np.nan)
     ctrl.reset()
     obs.reset(0, x0.copy())
     dt = dp * 1e-9
@@ -174,7 +178,7 @@ def run_command_path(scenario: Scenario, path: CommandPath, observer=None, drive
     stop_ns = None if path.stop_at is None else int(round(path.stop_at * 1e9))
     run = SimpleNamespace(q_d=np.concatenate([ctrl.desired(0.0)[:2], ctrl.delta_d]),
                           q_dot_d=np.zeros(N), samples=0, error="", ran_away=False, r=0,
-                          stopped=False)
+                          stopped=False, x_hat=x0.copy())
     flight: list = []          # predict: (tick it acts from, tau) of the answers in flight
     # counted from the initial error: a step of the desired angle larger than the bound (the
     # report's paper-3.1-constant starts 45 deg off) is a start, not a runaway
@@ -182,9 +186,9 @@ def run_command_path(scenario: Scenario, path: CommandPath, observer=None, drive
 
     def answer(k: int, t_ns: int) -> bool:
         """The controller's answer to sample k, offered at its arrival; False: it stopped."""
-        xh = np.asarray(obs.estimate(t_ns), float)
-        q, q_dot, ta_ns = xh[:N], xh[N:], t_ns
         try:
+            run.x_hat = xh = np.asarray(obs.estimate(t_ns), float)
+            q, q_dot, ta_ns = xh[:N], xh[N:], t_ns
             if predict_ticks:
                 # the state when this answer will act, under the answers still in flight
                 # (a feedback command as the driver evaluates it, at the predicted state)
@@ -201,8 +205,9 @@ def run_command_path(scenario: Scenario, path: CommandPath, observer=None, drive
                 tau_sent = cmd.tau0
             else:
                 tau_sent, _, run.q_d, run.q_dot_d = ctrl.update(ta_ns * 1e-9, q, q_dot)
-        except ControllerError as exc:
-            run.error = f"controller stopped at t = {t_ns * 1e-9:.6f} s: {exc}"
+        except (ControllerError, EstimatorError) as exc:
+            who = "controller" if isinstance(exc, ControllerError) else "estimator"
+            run.error = f"{who} stopped at t = {t_ns * 1e-9:.6f} s: {exc}"
             return False
         run.samples += 1
         arrival = t_ns + delays.next()
@@ -240,6 +245,11 @@ def run_command_path(scenario: Scenario, path: CommandPath, observer=None, drive
             row[19:21] = tau
             row[21:23] = traj[2:4]
             row[23:27] = run.q_dot_d[2:]
+            if log_estimate:
+                row[NCOL:NCOL + 2 * N] = run.x_hat
+                P = getattr(obs, "covariance", None)
+                row[NCOL + 2 * N:] = (0.0 if P is None else
+                                      np.sqrt(np.maximum(P[STD_INDEX, STD_INDEX], 0)))
             run.r += 1
             if progress and run.r % max(1, len(log) // 20) == 0:
                 print(f"\r  {100 * k / nsteps:5.1f} %", end="", file=sys.stderr, flush=True)

@@ -1,10 +1,9 @@
 """The offline loop with an observer between plant and controller (issue 9).
 
-A minimal Python driver of the same calls as the compiled loop of `simulation` (``Plant.step``,
-``Controller.update``), with the observer of `observer` in between: at each sample t_k the
-sensors read the true state, the estimate at t_k is what the controller gets, and the torque is
-held over [t_k, t_k+1). With `TrueStateObserver` it is the compiled loop's run bit for bit.
-(It stands in for the general command-path loop, `command_path.py`, until that one lands.)
+The one loop in Python (`command_path.run_command_path`) with no delay and plain effort, the
+observer of `observer` in between: at each sample t_k the sensors read the true state, the
+estimate at t_k is what the controller gets, and the torque is held over [t_k, t_k+1). With
+`TrueStateObserver` it is the compiled loop's run bit for bit.
 
 The log has the columns of `simulation.COLUMNS` (true state in the usual columns) followed by
 `ESTIMATE_COLUMNS`: the estimate the controller used, x_hat, and the estimator's standard
@@ -12,70 +11,31 @@ deviations of delta and delta' (sqrt of the covariance's diagonal; 0 for the tru
 """
 from __future__ import annotations
 
-import time
+import math
 
 import numpy as np
 
-from flexarm_controller.controller import ControllerError
-from flexarm_controller.estimator import EstimatorError
-from flexarm_msgs_cfg.robot import N
 from flexarm_msgs_cfg.scenario import Scenario
-from flexarm_plant.plant import PlantError
 
-from .simulation import COLUMNS, RunResult, build, period_ns
+from .simulation import COLUMNS, RunResult
 
 _STATE = ("theta1 theta2 delta11 delta12 delta21 delta22 dtheta1 dtheta2 ddelta11 ddelta12 "
           "ddelta21 ddelta22").split()
 ESTIMATE_COLUMNS = tuple(f"{c}_hat" for c in _STATE) + tuple(
     f"{c}_std" for c in _STATE if "delta" in c)
 OBSERVED_COLUMNS = COLUMNS + ESTIMATE_COLUMNS
-_STD_IDX = np.array([i for i, c in enumerate(_STATE) if "delta" in c])
+STD_INDEX = np.array([i for i, c in enumerate(_STATE) if "delta" in c])   # of the _std columns
 
 
 def simulate_observed(scenario: Scenario, observer, log_every: int = 1) -> RunResult:
-    """Run ``scenario`` with the controller on ``observer``'s estimates."""
-    plant, ctrl = build(scenario)
-    dt_ns = period_ns(scenario.controller.rate_hz)
-    dt = dt_ns * 1e-9
-    nsteps = int(round(scenario.duration * 1e9 / dt_ns)) + 1
-    log = np.full(((nsteps - 1) // log_every + 1, len(OBSERVED_COLUMNS)), np.nan)
-    ctrl.reset()
-    x = np.ascontiguousarray(scenario.x0, float)
-    observer.reset(0, x)
-    tau = np.zeros(2)
-    nc = len(COLUMNS)
-    r = 0
-    error = ""
-    t0 = time.perf_counter()
-    for k in range(nsteps):
-        t_ns = k * dt_ns
-        t = t_ns * 1e-9
-        observer.measure(t_ns, x, tau)
-        try:
-            x_hat = observer.estimate(t_ns)
-            tau, _, q_d, q_dot_d = ctrl.update(t, x_hat[:N], x_hat[N:])
-        except (ControllerError, EstimatorError) as exc:
-            error = f"stopped at t = {t:.6f} s: {exc}"
-            break
-        if k % log_every == 0:
-            row = log[r]
-            row[0] = t
-            row[1:13] = x
-            row[13:19] = q_d
-            row[19:21] = tau
-            row[21:27] = q_dot_d
-            row[nc:nc + 12] = x_hat
-            P = getattr(observer, "covariance", None)
-            row[nc + 12:] = 0.0 if P is None else np.sqrt(np.maximum(P[_STD_IDX, _STD_IDX], 0))
-            r += 1
-        try:
-            x = plant.step(x, tau, dt)
-        except PlantError as exc:
-            error = f"plant stopped at t = {t:.6f} s: {exc}"
-            break
-    wall = time.perf_counter() - t0
-    rows = ~np.isnan(log[:, 0])
-    return RunResult(scenario, log[rows], wall, nsteps, error)
+    """Run ``scenario`` with the controller on ``observer``'s estimates: the one loop in Python
+    (`command_path.run_command_path`: no delay, one rate, plain effort, the driver on the true
+    state) without its runaway bound (a run ends where the plant or the estimator stops), its log
+    with the estimate columns."""
+    from .command_path import CommandPath, run_command_path   # it imports the columns here
+    return run_command_path(scenario, CommandPath(runaway_theta_error=math.inf,
+                                                  runaway_speed=math.inf),
+                            observer=observer, log_every=log_every, log_estimate=True)
 
 
 def estimator_summary(res: RunResult, observer) -> dict:
