@@ -55,3 +55,18 @@ def test_the_controller_checks_over_its_own_model_without_the_plant():
     v = own.check(_constant((-45, 45), 10000.0), advise=False)
     assert v.points[-1].rho == pytest.approx(8.9, rel=2e-2) and not v.stable
     assert own.check(_constant((-45, 0), 10000.0), advise=False).stable
+
+
+def test_a_multi_rate_run_is_judged_at_the_controllers_rate(capsys):
+    """A controller slower than the driver runs its sampled law at its own period (issue 8), so
+    the command-line check judges that rate: the direct law at [-45, 0] deg is stable with a
+    10 kHz driver and controller (SPEC 7: 0.99996), unstable with the controller at 1 kHz
+    (11.7), whatever the driver's rate."""
+    from types import SimpleNamespace
+    args = SimpleNamespace(strict=True, quiet=True, no_preflight=False)
+    s = _constant((-45, 0), 10000.0)
+    assert preflight.run_check(s, args, "run") is None
+    assert preflight.run_check(s, args, "run", controller_rate_hz=10000.0) is None
+    assert preflight.run_check(s, args, "run", controller_rate_hz=1000.0) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("run: ERROR:") and "1000 Hz" in line

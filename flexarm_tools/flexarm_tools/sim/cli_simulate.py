@@ -184,7 +184,10 @@ def main(argv=None) -> int:
         print(f"simulate: {exc}", file=sys.stderr)
         return 2
     checkpoint()                               # first use: the input is checked (precheck.py)
-    refused = preflight.run_check(scen, args, "simulate")
+    # plain effort held over a slower controller's period: its law at its own rate; with the
+    # feedback command the driver closes the loop at every tick, which this map does not model
+    refused = preflight.run_check(scen, args, "simulate", controller_rate_hz=(
+        path.controller_rate_hz if path.command != "feedback" else None))
     if refused:
         return refused
     c = scen.controller

@@ -32,12 +32,18 @@ def add_arguments(p) -> None:
                    help="skip the pre-flight stability check (one-sample spectral radius)")
 
 
-def run_check(scenario, args, prog: str, delay_periods: int = 0) -> int | None:
+def run_check(scenario, args, prog: str, delay_periods: int = 0,
+              controller_rate_hz: float | None = None) -> int | None:
     """The check as the command-line tools run it: prints one line to stderr; returns 2 when
-    ``--strict`` and unstable (the caller exits with it), else None."""
+    ``--strict`` and unstable (the caller exits with it), else None. ``controller_rate_hz``: a
+    multi-rate run's controller rate, when its plain effort is held over its own period, so
+    the map is one controller sample (as the controller node judges itself), instead of the
+    scenario's (the driver's) rate."""
     import sys
     if getattr(args, "no_preflight", False):
         return None
+    if controller_rate_hz and controller_rate_hz != scenario.controller.rate_hz:
+        scenario = scenario.with_overrides(rate_hz=controller_rate_hz)
     try:
         v = check(scenario, delay_periods)
     except Exception as exc:  # noqa: BLE001 - the check must never stop a run it cannot judge
