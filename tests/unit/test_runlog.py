@@ -218,3 +218,17 @@ def test_estimate_columns_paired_by_stamp_nan_where_missing(tmp_path):
     assert header == list(CSV_COLUMNS) + list(ESTIMATE_COLUMNS) + ["command_fresh"]
     np.testing.assert_array_equal(data[:, -1], 1.0)
     assert np.isnan(data[2, len(CSV_COLUMNS) + 2])
+
+
+def test_thinned_multirate_rows_are_the_unthinned_ones():
+    """--log-rate keeps every log_every-th state of a multi-rate run: the kept rows are those of
+    the full log (fresh flag, last desired state, theta_d interpolated between answers), also
+    when the controller answers the states the thinning drops (odd k, log_every 2)."""
+    recs = [r for k in range(12) for r in _records(k)
+            if k % 2 == 1 or r.topic not in ("desired_state", "/flexarm/effort_command")]
+    full, _ = runlog.rows_from_messages(recs, P, command_fresh=True, answer_every=2)
+    thin, rep = runlog.rows_from_messages(recs, P, log_every=2, command_fresh=True,
+                                          answer_every=2)
+    assert rep["rows"] == 6 and rep["unanswered"] == 6
+    np.testing.assert_array_equal(thin, full[::2])
+    assert not np.isnan(thin[1:, COL["theta_d1"]]).any()     # k = 2, 4, ...: between answers

@@ -41,12 +41,12 @@ from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES, N
 from .reader import (ESTIMATE_TOPICS, FRESH_COLUMN, ROW_TOPICS, Record,  # noqa: F401
                      estimate_key, pair_by_stamp, record_from_cdr,
                      records as records_from_mcap, topic_key)
+from ..sim.observed_loop import STD_INDEX
 from ..sim.simulation import NCOL
 
 # the estimate columns (observed_loop.ESTIMATE_COLUMNS): x_hat (12), then the σ of the delta and
 # delta' entries of x = [theta, delta, theta', delta'] (8)
 N_ESTIMATE = 4 * N - 4
-_STD_IDX = np.array([i for i in range(2 * N) if i % N >= 2])
 
 # (key, field) -> columns of the row
 _FILL = {
@@ -92,8 +92,6 @@ def rows_from_messages(records, period_ns: int, log_every: int = 1,
     rows = state if command_fresh else state & answered
     k, rem = np.divmod(stamps - origin_ns, period_ns)
     report["off_grid"] = int(np.count_nonzero(rows & (rem != 0)))
-    if log_every != 1:
-        rows &= (rem == 0) & (k % log_every == 0)
     keep = np.flatnonzero(rows)
     width = NCOL + (N_ESTIMATE if estimates else 0)
     log = np.full((len(keep), width + int(command_fresh)), np.nan)
@@ -101,15 +99,21 @@ def rows_from_messages(records, period_ns: int, log_every: int = 1,
     for key, fill in _FILL.items():
         for f, cols in fill:
             log[:, cols] = smp.values[key][f][keep]
-    if estimates:
-        log[:, NCOL:width], report["estimates"] = estimate_columns(est, stamps[keep])
     if command_fresh:
+        # over every state sample, before thinning: the last answer and the interpolation
+        # span are those of the run, not of the rows kept
         fresh = answered[keep]
         _fill_unanswered(log, fresh, smp, keep, state)
         if answer_every > 1:
             _interpolate_theta_d(log, fresh, stamps[keep], answer_every * period_ns)
         log[:, width] = fresh
-        report["unanswered"] = int(np.count_nonzero(~fresh))
+    if log_every != 1:
+        thin = (rem[keep] == 0) & (k[keep] % log_every == 0)
+        keep, log = keep[thin], log[thin]
+    if estimates:
+        log[:, NCOL:width], report["estimates"] = estimate_columns(est, stamps[keep])
+    if command_fresh:
+        report["unanswered"] = int(np.count_nonzero(log[:, width] == 0))
     report["rows"] = len(keep)
     if len(keep):
         report["first_stamp_ns"], report["last_stamp_ns"] = int(stamps[keep[0]]), \
@@ -150,8 +154,8 @@ def estimate_columns(records, stamps) -> tuple[np.ndarray, dict]:
             continue
         r = cov.get(s)
         if r is not None and len(r.position) == 2 * N:
-            # as the offline loop writes it (observed_loop.simulate_observed)
-            row[2 * N:] = np.sqrt(np.maximum(r.position[_STD_IDX], 0))
+            # as the offline loop writes it (command_path, log_estimate)
+            row[2 * N:] = np.sqrt(np.maximum(r.position[STD_INDEX], 0))
         out[i] = row
     rep["rows_without_estimate"] = int(np.count_nonzero(np.isnan(out).any(axis=1)))
     return out, rep
