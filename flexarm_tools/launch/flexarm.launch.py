@@ -79,7 +79,8 @@ def _nodes(context):
     rate = scen.controller.rate_hz
     crate = controller_rate_for(arg['mode'], rate, _number('controller_rate',
                                                            arg['controller_rate'])
-                                if arg['controller_rate'] else None)
+                                if arg['controller_rate'] else None,
+                                scen.controller.discretization)
     why = controller_rate_error(crate, rate, arg['mode'], rate_name='rate')
     if why:
         raise ValueError(f"launch argument controller_rate:={arg['controller_rate'] or crate!r}: "

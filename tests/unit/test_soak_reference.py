@@ -37,6 +37,15 @@ def test_controller_rate_of_a_run(mode, rate, requested, expected):
     assert launcher.controller_rate_for(mode, rate, requested) == expected
 
 
+def test_the_direct_law_keeps_its_rate_by_default():
+    """The default multi-rate is for the sampled law: the direct law needs its high rate (SPEC
+    7: at [-45, 0] deg unstable at 1 kHz, spectral radius 11.7), so a 10 kHz real-time run
+    stays single-rate unless a controller rate is asked for."""
+    assert launcher.controller_rate_for("realtime", 10000.0, None, "direct") == 10000.0
+    assert launcher.controller_rate_for("realtime", 10000.0, None, "sampled") == 500.0
+    assert launcher.controller_rate_for("realtime", 10000.0, 5000.0, "direct") == 5000.0
+
+
 @pytest.mark.parametrize("controller_rate, rate, mode, words", [
     (500.0, 1000.0, "realtime", None),
     (100.0, 1000.0, "realtime", None),

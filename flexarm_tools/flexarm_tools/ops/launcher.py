@@ -116,13 +116,16 @@ def _nth(m: int) -> str:
     return f"{m}{suffix}"
 
 
-def controller_rate_for(mode: str, rate: float, requested: float | None = None) -> float:
-    """The controller's rate of a run: ``requested``, else in real time
-    `default_controller_rate` (a newcomer's 1 kHz run then keeps its rows), in lock-step the
-    driver's ``rate`` (single-rate, bit-identical to scripts/simulate)."""
+def controller_rate_for(mode: str, rate: float, requested: float | None = None,
+                        discretization: str = "sampled") -> float:
+    """The controller's rate of a run: ``requested``, else in real time with the sampled law
+    `default_controller_rate` (a newcomer's 1 kHz run then keeps its rows), else the driver's
+    ``rate``: in lock-step (single-rate, bit-identical to scripts/simulate), and for the
+    direct law, which needs its high rate (SPEC 7: unstable at 1 kHz)."""
     if requested is not None:
         return float(requested)
-    return default_controller_rate(rate) if mode == "realtime" else float(rate)
+    multi = mode == "realtime" and discretization == "sampled"
+    return default_controller_rate(rate) if multi else float(rate)
 
 
 # ---------------------------------------------------------------------------- environment
@@ -447,7 +450,7 @@ def run(scen, mode: str, out: Path, log_every: int = 1, domain_id: int | None = 
     c = scen.controller
     period = contract.period_ns(c.rate_hz)
     nsteps = int(round(scen.duration * 1e9 / period)) + 1
-    crate = controller_rate_for(mode, c.rate_hz, controller_rate)
+    crate = controller_rate_for(mode, c.rate_hz, controller_rate, c.discretization)
     why = controller_rate_error(crate, c.rate_hz, mode)
     if why:
         raise ValueError(f"controller_rate {crate:g}: {why}")

@@ -78,7 +78,7 @@ from flexarm_msgs_cfg import contract
 from . import lifetime
 # the controller's rate, shared with scripts/run (its default and its check)
 from .launcher import (CONTROLLER_RATE_MAX, controller_rate_error,  # noqa: F401
-                       default_controller_rate, recorder_priority)
+                       controller_rate_for, default_controller_rate, recorder_priority)
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 # flexarm_msgs: the interface package (generated Python module and libraries)
@@ -673,7 +673,8 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
     plant_p, ctrl_p = dict(node_params or {}), dict(node_params or {})
     if command == "effort":
         plant_p["accept"], ctrl_p["feedback_command"] = "effort", False
-    controller_rate = float(controller_rate or default_controller_rate(rate))
+    controller_rate = controller_rate_for("realtime", rate, controller_rate or None,
+                                          discretization)
     if controller_rate != rate:
         ctrl_p["rate"] = controller_rate
     est_p = {k: v for k, v in (node_params or {}).items() if k == "sched_priority"}
