@@ -420,8 +420,9 @@ class NodeShell:
         self.pub_diag.publish(diagnostic_array(self.node, stamp_ns, level, message, values))
 
     def prepare_run(self, realtime: bool, sched_priority: int) -> None:
-        """Real time: fine timer slack and SCHED_FIFO (a warning where not permitted); then
-        the start-up objects out of the collector's way (shorter GC pauses)."""
+        """Real time: fine timer slack and SCHED_FIFO (a warning where not permitted), and a
+        warning when the kernel caps the DDS profile's socket buffers; then the start-up
+        objects out of the collector's way (shorter GC pauses)."""
         if realtime:
             fine_timer_slack()
             why = realtime_scheduling(sched_priority) if sched_priority else ""

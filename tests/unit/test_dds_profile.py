@@ -41,9 +41,10 @@ def test_the_profile_puts_user_data_on_loopback_udp_only():
 
 
 def test_the_profiles_one_transport_is_udp_on_loopback_with_large_buffers():
-    """The participant's only transport of its own is UDPv4 bound to 127.0.0.1, with the
-    socket buffers `SOCKET_BUFFER_BYTES` (the default 208 KiB overflowed under load: dropped
-    datagrams stall a reliable reader until they are repaired); Fast DDS's built-in ones off."""
+    """The profile's one transport is UDPv4 bound to 127.0.0.1, with the socket buffers
+    `SOCKET_BUFFER_BYTES` (the default 208 KiB overflowed under load: dropped datagrams stall a
+    reliable reader until they are repaired), Fast DDS's built-in ones off (rmw_fastrtps adds
+    its own beside it; the nodes' receivers get these buffers: tests/ros/test_restarts.py)."""
     root = ET.parse(DDS_PROFILE).getroot()
     descriptors = list(root.iter(NS + "transport_descriptor"))
     assert len(descriptors) == 1

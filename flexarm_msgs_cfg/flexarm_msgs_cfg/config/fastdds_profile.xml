@@ -13,14 +13,19 @@
   the live port (docs/nodes.md, "Transport"). With this locator the nodes open no
   shared-memory port, and discovery (metatraffic) is UDP on loopback as before.
 
-  The UDPv4 transport is our own so that its sockets get 4 MiB buffers (the kernel doubles the
-  value and caps it at net.core.rmem_max / wmem_max). With the system's default 208 KiB, a
+  The UDPv4 transport is our own so that its sockets get 4 MiB buffers (the kernel caps the
+  request at net.core.rmem_max / wmem_max, then doubles it). rmw_fastrtps under LOCALHOST still
+  adds its shared-memory and a default UDPv4 transport beside it; the receivers on the
+  participant's ports are this one's (bound to 127.0.0.1, 8 MiB measured), the other adds send
+  sockets with the default buffers (a loopback send does not queue: the datagram goes straight
+  into the receiver's buffer). With the system's default 208 KiB, a
   reader stalled for some tens of ms at 1 kHz (the recorder at normal priority beside busy
   processes, a node throttled by the kernel's real-time budget) overflowed its socket: the
   datagrams were dropped, and a reliable reader then holds every later sample until the gap is
   repaired, up to the writer's next heartbeat. Measured with the soak's load option, 40 s each:
   with the default buffers one run of three lost control after 30.3 s and another lost 3,074
-  samples in the recorder; with these, no datagram was dropped (README, "Transport").
+  samples in the recorder; with these, no datagram was dropped (docs/nodes.md, "Socket
+  buffers").
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
