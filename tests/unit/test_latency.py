@@ -258,3 +258,21 @@ def test_stability_cases_are_classified_by_what_the_run_did():
     assert ok["stable"] and 0 < ok["theta_err"] < ok["theta_err_mid"]
     assert stability._ratio(away, ok) is None
     assert stability._ratio(ok, ok) == 1.0
+
+
+@pytest.mark.parametrize("side", ["controller", "driver"])
+def test_an_estimator_that_fails_while_measuring_ends_the_run_in_one_line(side):
+    """A filter that refuses a measurement (e.g. more of them than one filter sample takes)
+    stops the offline run with the reason, as one that fails to estimate does; no traceback."""
+    from flexarm_controller.estimator import EstimatorError
+    from flexarm_tools.sim.observer import TrueStateObserver
+
+    class Refusing(TrueStateObserver):
+        def measure(self, t_ns, x_true, tau_applied):
+            if t_ns >= 5_000_000:
+                raise EstimatorError("too many measurements between two filter samples")
+            super().measure(t_ns, x_true, tau_applied)
+    kw = {"observer" if side == "controller" else "driver_observer": Refusing()}
+    r = run_command_path(scen(0.05), CommandPath(command="feedback"), **kw)
+    assert "estimator stopped at t = 0.005" in r.error and "too many measurements" in r.error
+    assert "\n" not in r.error and r.log[-1, 0] < 0.006

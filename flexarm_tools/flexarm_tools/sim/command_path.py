@@ -130,8 +130,8 @@ class _ObservedSensing:
         observer.reset(0, self.x_hat.copy())
 
     def read(self, t_ns: int, x_true, tau_applied) -> list:
-        self.observer.measure(t_ns, x_true, tau_applied)
         try:
+            self.observer.measure(t_ns, x_true, tau_applied)
             self.x_hat = np.array(self.observer.estimate(t_ns), float)
         except EstimatorError as exc:
             raise DriverEstimateError(str(exc)) from None
@@ -227,7 +227,11 @@ def run_command_path(scenario: Scenario, path: CommandPath, observer=None, drive
         if sim.error:                     # the driver's estimator stopped
             run.error, run.stopped = sim.error, True
             return
-        obs.measure(t_ns, sim.x, sim.tau_applied)
+        try:
+            obs.measure(t_ns, sim.x, sim.tau_applied)
+        except EstimatorError as exc:    # e.g. more measurements than a filter sample takes
+            run.error, run.stopped = f"estimator stopped at t = {t:.6f} s: {exc}", True
+            return
         if k % m == 0 and (silence_ns is None or t_ns < silence_ns) and not answer(k, t_ns):
             run.stopped = True
             return
