@@ -64,6 +64,11 @@ def test_controller_rate_check(controller_rate, rate, mode, words):
         assert why is None
     else:
         assert why is not None and words in why, why
+        # one rule per message: a divisor refusal does not read as the upper bound's
+        if words.startswith("whole number of"):
+            assert "at most" not in why, why
+        if words.startswith("at most"):
+            assert "whole number" not in why, why
 
 
 @pytest.mark.parametrize("rate", [100.0, 250.0, 1000.0, 2000.0, 10000.0, 4000.0, 1250.0])

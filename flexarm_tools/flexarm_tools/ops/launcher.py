@@ -100,10 +100,14 @@ def controller_rate_error(controller_rate: float, rate: float, mode: str = "real
     state and the controller answers each one, so its law would run at the wrong period)."""
     from flexarm_msgs_cfg.scenario import RATE_MIN
     c = controller_rate
-    if not (math.isfinite(c) and RATE_MIN <= c <= rate) or \
-            contract.period_ns(c) % contract.period_ns(rate):
-        return (f"must be a whole number of {rate_name} periods (at most {rate_name} {rate:g} "
-                f"Hz, at least {RATE_MIN:g} Hz)")
+    if not (math.isfinite(c) and c >= RATE_MIN):
+        return f"must be at least {RATE_MIN:g} Hz and a whole number of {rate_name} periods"
+    if c > rate:
+        return (f"must be at most {rate_name} {rate:g} Hz (the controller cannot answer more "
+                "often than the driver samples)")
+    if contract.period_ns(c) % contract.period_ns(rate):
+        return (f"must be a whole number of {rate_name} periods ({rate:g} Hz / {c:g} Hz is not "
+                "a whole number)")
     if c != rate and mode != "realtime":
         return (f"below {rate_name} {rate:g} Hz only in real time (lock-step: the plant waits "
                 "for the controller's answer to every state)")
