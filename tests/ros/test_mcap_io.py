@@ -591,10 +591,15 @@ def test_recorder_stalled_counts_every_message_it_lost(tmp_path, sub_env):
     """A recorder stopped (SIGSTOP) while 5000 messages go by a writer that keeps 1000 cannot
     get them all; what it misses it reports (DDS sample lost): recorded + lost = published,
     in the log, the summary and the file's metadata, and what it has is in order."""
+    from flexarm_msgs_cfg.dds_env import DDS_PROFILE, PROFILES_ENV, SOCKET_BUFFER_BYTES
     from flexarm_tools.ops.soak import reported_lost
     path = tmp_path / "stalled.mcap"
     count = 5000
-    recorder = start_recorder(path, sub_env, "-o", str(path))
+    # the recorder with the nodes' profile but 64 KiB socket buffers: the nodes' 8 MiB hold all
+    # 5000 datagrams of the stall, and what is tested here is the accounting of a loss
+    small = tmp_path / "small_buffers.xml"
+    small.write_text(Path(DDS_PROFILE).read_text().replace(str(SOCKET_BUFFER_BYTES), "65536"))
+    recorder = start_recorder(path, {**sub_env, PROFILES_ENV: str(small)}, "-o", str(path))
     try:
         # it publishes 0.2 s after the recorder's reader matched, for 2.5 s
         publisher = run_publisher(sub_env, count, rate=2000, wait=False)
