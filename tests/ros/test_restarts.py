@@ -128,7 +128,8 @@ def test_the_nodes_open_no_shared_memory_port(users_transport, tmp_path):
     participant opens no shared-memory port of its own, where a plain rclpy participant under
     LOCALHOST discovery does (rmw_fastrtps registers shared memory + UDPv4 itself; Fast DDS
     2.14.5 then creates a shared-memory port for user data, the transport a restarted controller
-    was lost on; docs/nodes.md, "Transport")."""
+    was lost on; docs/nodes.md, "Transport"); and its receivers get the profile's socket
+    buffers (docs/nodes.md, "Socket buffers")."""
     own, rcvbuf = {}, {}
     for kind in ("plain", "nodes"):
         r = subprocess.run([sys.executable, "-c", OWN_PORTS, kind], cwd=tmp_path,
