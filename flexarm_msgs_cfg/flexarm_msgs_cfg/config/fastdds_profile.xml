@@ -19,8 +19,8 @@
   participant's ports are this one's (bound to 127.0.0.1, 8 MiB measured), the other adds send
   sockets with the default buffers (a loopback send does not queue: the datagram goes straight
   into the receiver's buffer). With the system's default 208 KiB, a
-  reader stalled for some tens of ms at 1 kHz (the recorder at normal priority beside busy
-  processes, a node throttled by the kernel's real-time budget) overflowed its socket: the
+  reader stalled for some tens of ms at 1 kHz (the recorder, SCHED_FIFO one below the nodes
+  and so served last, a node throttled by the kernel's real-time budget) overflowed its socket: the
   datagrams were dropped, and a reliable reader then holds every later sample until the gap is
   repaired, up to the writer's next heartbeat. Measured with the soak's load option, 40 s each:
   with the default buffers one run of three lost control after 30.3 s and another lost 3,074
