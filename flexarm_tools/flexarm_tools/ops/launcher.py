@@ -24,10 +24,11 @@
 ``--controller-rate HZ`` (real time; issue 8 multi-rate): the plant (the driver) runs at the
 scenario's rate, the controller at HZ, a whole number of driver periods: it answers every m-th
 state, its sampled law at its own period, and the driver evaluates the feedback command it holds
-at every tick. Default in real time: `default_controller_rate` (at most `CONTROLLER_RATE_MAX`,
-500 Hz, as scripts/soak: a 1 kHz Python controller and plant would use up the 2 cores' real-time
-budget and run.csv would miss rows); in lock-step the driver's rate (the plant waits for an
-answer to every state, so a slower controller is refused). The states the controller did not
+at every tick. Default in real time with the sampled law: `default_controller_rate` (at most
+`CONTROLLER_RATE_MAX`, 500 Hz, as scripts/soak: a 1 kHz Python controller and plant would use
+up the 2 cores' real-time budget and run.csv would miss rows); with the direct law, which needs
+its high rate (SPEC 7), and in lock-step the driver's rate (there the plant waits for an answer
+to every state, so a slower controller is refused). The states the controller did not
 answer are rows of run.csv with ``command_fresh`` = 0 (`runlog`); run_info.json has
 ``controller_rate_hz`` and ``controller_answers_every``.
 
