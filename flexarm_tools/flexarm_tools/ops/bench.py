@@ -32,6 +32,9 @@ TARGETS = {  # key: (comparison, target, unit)
     "offline_rtf_paper": (">=", 30, "sim s / wall s"),
     "offline_rtf_1khz": (">=", 150, "sim s / wall s"),
     "controller_update_us_median": ("<=", 20, "us"),
+    "plant_tick_us_median": ("", "", "us (one real-time plant tick, ROS-free)"),
+    "plant_tick_us_p99": ("", "", "us"),
+    "plant_tick_us_mean": ("", "", "us (markers amortized)"),
     "lockstep_steps_per_s": (">=", "0.8 x pingpong", "steps/s"),
     "pingpong_steps_per_s": ("", "", "round trips/s"),
     "realtime_latency_p50_ms": ("", "", "ms"),
@@ -89,6 +92,78 @@ def controller_update_us(n: int = 20000, feedback: bool = False) -> float:
         call(k * 1e-3, q, q_dot)
         samples[k] = clock() - t0
     return float(np.median(samples) / 1e3)
+
+
+def plant_tick_us(n: int = 5000, warm: int = 500) -> dict:
+    """One real-time tick of the plant node's work, ROS-free (no DDS, a made-up monotonic
+    clock), as `PlantNode` does it under `tick.run_ticks`: the feedback command answering the
+    previous sample through `SimulatedDriver.message` (the node's executor takes it while the
+    tick sleeps), `advance` (one period of `Plant.step`), `sampled`, the two JointState encodes
+    and every `markers.marker_every`-th tick the markers (1 kHz, marker_rate's default 30 Hz).
+    The commands are `Controller.feedback`'s answers to the sampled states (encoded outside the
+    timed part: that is the controller's work). Per-tick times in us: median, p99 and mean
+    (the mean carries the markers amortized) over ``n`` ticks after ``warm``."""
+    from flexarm_msgs_cfg import cdr, contract, markers
+    from flexarm_msgs_cfg.feedback import FeedbackCommand
+    from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES, N
+    from flexarm_plant.sim_driver import PlantSettings, SimulatedDriver
+    from flexarm_plant.tick import run_ticks
+
+    rate = 1000.0
+    scen = load_scenario("paper-3.2-sine").with_overrides(
+        rate_hz=rate, discretization="sampled", duration=(n + warm) / rate)
+    s = PlantSettings.from_parameters(contract.default, True)
+    sim = SimulatedDriver.from_scenario(scen, s, True, clock=lambda: 0)
+    _, ctrl = build(scen)
+    js = cdr.JointStateCodec(JOINT_NAMES, contract.TOPICS["joint_states"].fields)
+    es = cdr.JointStateCodec(MODE_NAMES, contract.TOPICS["elastic_states"].fields)
+    every = markers.marker_every(rate, s.marker_rate)
+    model = sim.plant.model
+    period = sim.dt_ns
+    fake = {"mono": 10 ** 12, "msg": None}
+    clock = time.perf_counter_ns
+    times = []
+    start = [0]
+
+    def answer(stamp_ns: int) -> bytes:      # the controller's work: not timed
+        x = sim.x
+        tau0, K, tau_t = ctrl.feedback(stamp_ns * 1e-9, x[:N], x[N:])[:3]
+        return cdr.encode_feedback(FeedbackCommand(stamp_ns, tau0, x.copy(), K, tau_t))
+
+    def sleep_until(deadline: int) -> None:
+        # woken 30 us late; the answer arrived 400 us before the deadline, taken in the sleep
+        start[0] = clock()
+        if fake["msg"] is not None:
+            sim.message("feedback_command", fake["msg"], deadline - 400_000, None)
+        fake["mono"] = deadline + 30_000
+
+    def sample(k: int, stamp: int, deadline: int, mono_now: int) -> None:
+        sim.sampled(k, stamp, deadline, mono_now)
+        # as PlantNode._publish_state
+        x = sim.x
+        js.encode(stamp, position=x[0:2], velocity=x[N:N + 2], effort=sim.tau_applied)
+        es.encode(stamp, position=x[2:N], velocity=x[N + 2:])
+        if every and sim.published % every == 0:
+            markers.marker_array(model, x[:N], stamp, s.marker_frame, s.marker_scale)
+        sim.published += 1
+        if k:
+            times.append(clock() - start[0])
+        fake["msg"] = answer(stamp)
+
+    sim.ticks.base_ns = base = fake["mono"]    # stamps from 0, the controller's clock
+    done = run_ticks(sim.ticks, sim.nsteps, sleep_until=sleep_until,
+                     mono=lambda: fake["mono"], ros_now=lambda: fake["mono"] - base,
+                     advance=sim.advance, sample=sample, work=sim.work)
+    if done != sim.nsteps or sim.error:
+        raise RuntimeError(f"plant tick bench stopped at tick {done}: {sim.error}")
+    # an answer per sample (the last one's in the final sleep): else not the path measured
+    if sim.missed or sim.input.guard.accepted != sim.nsteps:
+        raise RuntimeError(f"plant tick bench: {sim.missed} periods missed, "
+                           f"{sim.input.guard.accepted} of {sim.nsteps} commands accepted")
+    t = np.array(times[warm:]) / 1e3
+    return {"plant_tick_us_median": float(np.median(t)),
+            "plant_tick_us_p99": float(np.percentile(t, 99)),
+            "plant_tick_us_mean": float(t.mean()), "plant_tick_ticks": int(t.size)}
 
 
 def sweep_figures(quick: bool = False) -> dict:
@@ -175,6 +250,8 @@ def run(which: set[str], quick: bool = False, plot_path=None, soak_duration: flo
             "paper-3.2-sine", 1000, "sampled", d)
         res["controller_update_us_median"] = controller_update_us()
         res["controller_feedback_us_median"] = controller_update_us(feedback=True)
+    if "plant" in which:
+        res.update(plant_tick_us(1000 if quick else 5000))
     if "delay" in which:
         # the command path offline (issue 8): paper-3.2-sine, 1 kHz, sim/stability.py
         from ..sim.stability import bench_figures
@@ -230,7 +307,8 @@ def _check_json_path(path: Path) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="scripts/bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", required=True, metavar="PATH", help="write the figures here")
-    p.add_argument("--only", choices=("offline", "delay", "sweep", "ros", "estimator", "soak"),
+    p.add_argument("--only", choices=("offline", "plant", "delay", "sweep", "ros", "estimator",
+                                        "soak"),
                    action="append", help="run only this group (repeatable; default: all but "
                    "soak, which takes three real-time runs, about 25 min at the default "
                    "--soak-duration)")
@@ -239,7 +317,7 @@ def main(argv=None) -> int:
                    "multi-rate run takes 60 s)")
     p.add_argument("--quick", action="store_true", help="shorter runs (a smoke check)")
     args = p.parse_args(argv)
-    which = set(args.only or ("offline", "delay", "sweep", "ros", "estimator"))
+    which = set(args.only or ("offline", "plant", "delay", "sweep", "ros", "estimator"))
     refused = _check_json_path(Path(args.json))    # before minutes of measuring, not after
     if refused:
         print(f"bench: --json {args.json}: {refused}", file=sys.stderr)
