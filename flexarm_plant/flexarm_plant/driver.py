@@ -14,7 +14,10 @@ Rules (docs/hardware.md, "Tick semantics" and "Soft stop"):
   ``now_ns >= a`` and is never applied to an earlier tick (hardware cannot act on the past). Of
   the commands that arrived by a tick the one answering the newest state wins (a stamp older
   than the command in force is ``stale``; for equal stamps a feedback command replaces an
-  effort, the controller publishes both for each sample). ``lockstep``: arrival times are
+  effort, the controller publishes both for each sample; in real time a feedback command in
+  force is not displaced by a plain effort answering a state less than ``clock_horizon``
+  newer, so a feedback command that comes late or not at all does not hand the arm to the
+  10 ms hold of an effort while the local law is still good). ``lockstep``: arrival times are
   ignored, the command offered for sample k is applied at the tick of sample k, and nothing
   times out (the lock-step plant waits for every answer), so lock-step runs stay bit-identical
   to the offline simulator.
@@ -157,6 +160,12 @@ class DriverTick:
     def active_stamp_ns(self) -> int:
         return -1 if self._active is None else self._active.stamp_ns
 
+    def hold_ns(self, kind: str) -> int:
+        """How long a command of ``kind`` is held without a fresh one (real time)."""
+        if kind == "feedback":
+            return self.hold_timeout_ns
+        return min(self.hold_timeout_ns, self.effort_hold_timeout_ns)
+
     def step_bound(self, tick_ns: int) -> float:
         """The largest extra torque change per tick a stop (or resume) adds: effort_limit times
         the fraction of the ramp one tick covers (inf without a ramp; an unlimited joint: inf)."""
@@ -215,7 +224,17 @@ class DriverTick:
 
     def _replaces(self, p: _Pending) -> bool:
         a = self._active
-        if a is None or p.stamp_ns > a.stamp_ns:
+        if a is None:
+            return True
+        if p.kind == "effort" and a.kind == "feedback" and not self.lockstep:
+            # the local law in force closes the loop with fresh states at every tick, a plain
+            # effort is open loop (held 10 ms at most): a newer effort takes over only once
+            # it answers a state beyond the feedback command's clock horizon (the feedback
+            # commands stopped coming)
+            horizon = (self.hold_timeout_ns if self.clock_horizon_ns is None
+                       else self.clock_horizon_ns)
+            return p.stamp_ns > a.stamp_ns + horizon
+        if p.stamp_ns > a.stamp_ns:
             return True
         return p.stamp_ns == a.stamp_ns and p.kind == "feedback" and a.kind == "effort"
 
@@ -252,9 +271,7 @@ class DriverTick:
         elif self.lockstep:
             target = 1.0
         else:
-            hold = (self.hold_timeout_ns if a.kind == "feedback"
-                    else min(self.hold_timeout_ns, self.effort_hold_timeout_ns))
-            target = 1.0 if now_ns - a.arrival_ns <= hold else 0.0
+            target = 1.0 if now_ns - a.arrival_ns <= self.hold_ns(a.kind) else 0.0
         if target == 1.0 and not self._started:
             self._r, self._started = 1.0, True     # the start: full scale at once
         rate = 1.0 if self.ramp_time_ns == 0 else dt / self.ramp_time_ns

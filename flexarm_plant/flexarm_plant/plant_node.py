@@ -146,9 +146,11 @@ class PlantNode(NodeShell):
 
     def _sample(self, k: int, stamp: int, deadline: int, mono_now: int) -> None:
         if self.sim.sampled(k, stamp, deadline, mono_now):
-            s = self.settings
-            self._warn("timeout", f"no valid command for > {s.hold_timeout:g} s: torque "
-                                  f"ramped to zero over {s.ramp_time:g} s (timeouts: "
+            s, kind = self.settings, self.sim.input.driver.active_kind
+            hold = (f"the hold of the {kind} command in force "
+                    f"({self.sim.input.driver.hold_ns(kind) * 1e-9:g} s)" if kind else "its hold")
+            self._warn("timeout", f"no fresh valid command within {hold}: torque ramped to "
+                                  f"zero over {s.ramp_time:g} s (timeouts: "
                                   f"{self.sim.input.timeouts})")
             self._next_diag = 0
         self._publish_state(stamp)

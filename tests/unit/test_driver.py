@@ -91,6 +91,36 @@ def test_accept_selects_the_command_kinds():
     assert d.tick(3 * MS, X0, 0)[0] == pytest.approx(1.0)
 
 
+def test_a_late_feedback_command_is_not_displaced_by_the_effort_of_a_newer_state():
+    """accept both, in real time: a plain effort is held 10 ms at most (open loop), the local
+    law of a feedback command closes the loop with fresh states for the whole hold. An effort
+    answering a state within the clock horizon of the feedback command in force does not take
+    over (it would time out where the local law keeps the arm); beyond the horizon the efforts
+    take over (the feedback commands stopped coming)."""
+    d = make(accept="both")
+    c = fb(0)
+    d.offer_feedback(c, arrival_ns=1 * MS)
+    assert d.tick(1 * MS, X0, 0)[0] == pytest.approx(1.0)
+    # the feedback commands of the states at 1 ... 15 ms are late; their efforts arrive
+    for k in range(2, 17):
+        d.offer_effort([7.0, 7.0], arrival_ns=k * MS, stamp_ns=(k - 1) * MS)
+        tau = d.tick(k * MS, X0, 0)
+        assert d.active_kind == "feedback" and tau[0] == pytest.approx(1.0), k
+    assert d.state == "holding"      # past the effort's 10 ms hold, the local law still in force
+    late = fb(15 * MS, tau0=(2.0, -2.0))
+    d.offer_feedback(late, arrival_ns=17 * MS)
+    assert d.tick(17 * MS, late.x0, 15 * MS)[0] == 2.0 and d.active_kind == "feedback"
+    # no feedback command after it: the effort of a state beyond the horizon (20 ms) takes over
+    d.offer_effort([7.0, 7.0], arrival_ns=30 * MS, stamp_ns=15 * MS + 20 * MS + 1)
+    assert d.tick(30 * MS, X0, 0)[0] == 7.0 and d.active_kind == "effort"
+    # lock-step: the awaited answer applies at its tick whatever its kind (bit-identity)
+    d = make(accept="both", lockstep=True)
+    d.offer_feedback(fb(0), arrival_ns=0)
+    d.tick(0, X0, 0)
+    d.offer_effort([7.0, 7.0], arrival_ns=1 * MS, stamp_ns=1 * MS)
+    assert d.tick(1 * MS, X0, 1 * MS)[0] == 7.0 and d.active_kind == "effort"
+
+
 def test_malformed_commands_are_rejected_whole():
     d = make()
     assert d.offer_effort([1.0, math.nan], 0, 0) == (False, d.last_rejection)

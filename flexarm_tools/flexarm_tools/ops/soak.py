@@ -666,13 +666,17 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
     """One soak run; returns the summary (see the module docstring). ``node_params``: extra
     parameters of the nodes (e.g. sched_priority); ``load``: one busy process per core;
     ``controller_rate``: the controller slower than the plant (multi-rate); ``command``:
-    feedback (the plant takes the feedback command) or effort (plain effort only);
+    feedback (the plant takes the feedback command only, ``accept: feedback``: as a driver
+    that takes it would, it does not also read every plain effort) or effort (plain effort
+    only);
     ``sensors``: a sensor file, the estimator node between the sensors and the controller
     (the plant's driver evaluates a feedback command on its own estimate)."""
     warmup = min(10.0, duration / 6.0) if warmup is None else warmup
     plant_p, ctrl_p = dict(node_params or {}), dict(node_params or {})
     if command == "effort":
         plant_p["accept"], ctrl_p["feedback_command"] = "effort", False
+    else:   # the feedback command only: the plant neither reads nor judges the efforts
+        plant_p.setdefault("accept", "feedback")
     controller_rate = controller_rate_for("realtime", rate, controller_rate or None,
                                           discretization)
     if controller_rate != rate:
@@ -842,7 +846,7 @@ def main(argv=None) -> int:
                          "500 Hz for the 1 kHz driver: a 1 kHz Python controller and plant "
                          "use up 2 cores)")
     ap.add_argument("--command", choices=("feedback", "effort"), default="feedback",
-                    help="feedback: the plant takes the controller's feedback command "
+                    help="feedback: the plant takes only the controller's feedback command "
                          "(default); effort: plain effort commands only")
     ap.add_argument("--sensors", default=None, metavar="NAME|FILE",
                     help="the plant publishes sensor readings (ideal, realistic or a sensor "
