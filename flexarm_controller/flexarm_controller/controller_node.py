@@ -41,7 +41,7 @@ class ControllerNode(NodeShell):
         model = sc.plant_model()
         traj = trajectory_from_spec(sc.trajectory)
         self.controller = Controller(sc.controller_model(model), sc.controller, traj)
-        line = node_verdict(sc, s.preflight)    # the pre-flight check, own model only
+        line = node_verdict(sc, s.preflight, s.feedback)   # the pre-flight check, own model
         if line is not None:
             self.log_at(*line)
         self.step = ControlStep.from_settings(self.controller, sc, model, s)

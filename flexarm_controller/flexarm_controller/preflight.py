@@ -188,15 +188,26 @@ def check(scenario, delay_periods: int = 0, advise: bool = True, arm=model_arm) 
     return v
 
 
-def node_verdict(scenario, how: str) -> tuple[str, str] | None:
+# what the node's check cannot see when it also publishes the feedback command
+FEEDBACK_CAVEAT = ("; judged as plain effort held over the controller's period: a driver that "
+                   "takes flexarm/feedback_command evaluates the local law at every tick of its "
+                   "own, which this check does not model (scripts/simulate --command feedback "
+                   "--controller-rate judges that loop at the driver's rate)")
+
+
+def node_verdict(scenario, how: str, feedback: bool = False) -> tuple[str, str] | None:
     """What the controller node does with its parameter ``preflight`` = ``how``: None for
     "off"; else the `check` of the scenario as (log level, line): "info" if stable, else
-    "warning", or for "strict" `ParameterError` (the node does not start)."""
+    "warning", or for "strict" `ParameterError` (the node does not start). ``feedback``: the
+    node publishes the feedback command too, so an unstable line says what it judged (plain
+    effort at the controller's rate; a slower controller under a feedback-command driver can
+    be stable where this is not: docs/nodes.md, the stability region)."""
     if how == "off":
         return None
     v = check(scenario)
     if v.stable:
         return "info", v.message()
+    line = v.message() + (FEEDBACK_CAVEAT if feedback else "")
     if how == "strict":
-        raise ParameterError(f"parameter preflight = 'strict': {v.message()}")
-    return "warning", v.message()
+        raise ParameterError(f"parameter preflight = 'strict': {line}")
+    return "warning", line

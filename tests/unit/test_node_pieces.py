@@ -170,6 +170,19 @@ def test_preflight_verdict_of_the_node(monkeypatch, scen, how, stable, expect):
         assert preflight.node_verdict(scen, how) == expect
 
 
+def test_preflight_of_a_feedback_command_node_says_what_it_judged(monkeypatch, scen):
+    """The node's map is plain effort held over its own period; with the feedback command the
+    driver closes the loop at its own rate (a 100 Hz controller under a 1 kHz driver is stable,
+    docs/nodes.md): an unstable line says so, a stable one is unchanged."""
+    monkeypatch.setattr(preflight, "check", lambda sc: _verdict(False))
+    level, line = preflight.node_verdict(scen, "warn", feedback=True)
+    assert level == "warning" and line.startswith("VERDICT; judged as plain effort")
+    assert "feedback_command" in line
+    assert preflight.node_verdict(scen, "warn", feedback=False) == ("warning", "VERDICT")
+    monkeypatch.setattr(preflight, "check", lambda sc: _verdict(True))
+    assert preflight.node_verdict(scen, "warn", feedback=True) == ("info", "VERDICT")
+
+
 def test_preflight_off_checks_nothing(monkeypatch, scen):
     monkeypatch.setattr(preflight, "check", lambda sc: pytest.fail("checked"))
     assert preflight.node_verdict(scen, "off") is None
