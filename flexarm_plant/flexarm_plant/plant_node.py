@@ -48,6 +48,8 @@ class PlantNode(NodeShell):
         self.marker_every = markers.marker_every(self.rate, s.marker_rate)
         self.pub_markers = (self.publisher("arm_markers", contract.ARM_MARKERS, "markers")
                             if self.marker_every else None)
+        self.marker_codec = (markers.MarkerArrayCodec(s.marker_frame)   # serialized, no objects
+                             if self.marker_every else None)
         self.sensor_pub = None           # sensor mode (issue 9): readings on flexarm/sensors/*
         if self.sim.sensing is not None:  # (the driver's own sensors, its estimator reads them)
             from .sensor_messages import SensorPublisher
@@ -86,9 +88,8 @@ class PlantNode(NodeShell):
         if self.pub_clock is not None:
             self.pub_clock.publish(cdr.encode_clock(stamp_ns))
         if self.marker_every and self.sim.published % self.marker_every == 0:
-            s = self.settings
-            self.pub_markers.publish(markers.marker_array(
-                self.sim.plant.model, x[:N], stamp_ns, s.marker_frame, s.marker_scale))
+            self.pub_markers.publish(self.marker_codec.encode(
+                self.sim.plant.model, x[:N], stamp_ns, self.settings.marker_scale))
         self.sim.published += 1
         self._sample_rate.count += 1
 

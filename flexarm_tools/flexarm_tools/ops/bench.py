@@ -118,6 +118,7 @@ def plant_tick_us(n: int = 5000, warm: int = 500) -> dict:
     js = cdr.JointStateCodec(JOINT_NAMES, contract.TOPICS["joint_states"].fields)
     es = cdr.JointStateCodec(MODE_NAMES, contract.TOPICS["elastic_states"].fields)
     every = markers.marker_every(rate, s.marker_rate)
+    marker_codec = markers.MarkerArrayCodec(s.marker_frame)
     model = sim.plant.model
     period = sim.dt_ns
     fake = {"mono": 10 ** 12, "msg": None}
@@ -144,7 +145,7 @@ def plant_tick_us(n: int = 5000, warm: int = 500) -> dict:
         js.encode(stamp, position=x[0:2], velocity=x[N:N + 2], effort=sim.tau_applied)
         es.encode(stamp, position=x[2:N], velocity=x[N + 2:])
         if every and sim.published % every == 0:
-            markers.marker_array(model, x[:N], stamp, s.marker_frame, s.marker_scale)
+            marker_codec.encode(model, x[:N], stamp, s.marker_scale)
         sim.published += 1
         if k:
             times.append(clock() - start[0])

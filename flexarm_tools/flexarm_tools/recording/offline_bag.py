@@ -4,7 +4,8 @@ Per control sample k (stamp t_k): /clock, /joint_states (position θ, velocity �
 torque applied over the period ending at t_k, zero at k = 0 — the plant node's convention),
 /flexarm/elastic_states, /flexarm/desired_state, /flexarm/effort_command (effort τ_k, stamp t_k)
 and /effort_controller/commands; every `markers.marker_every`-th sample /flexarm/arm_markers
-(the plant node's defaults: 30 Hz, true-size deflections, frame "world"). Serialized with the nodes' own encoders (flexarm_msgs_cfg.cdr),
+(the plant node's defaults: 30 Hz, true-size deflections, frame "world"). Serialized with the nodes' own encoders (flexarm_msgs_cfg.cdr,
+markers.MarkerArrayCodec),
 written with mcap_io.BagWriter (rosbag2 layout); log time = publish time = the stamp (sim time).
 A metadata record ``flexarm`` carries the complete scenario (`Scenario.to_dict`), from which
 plot and replay rebuild the model and the controller.
@@ -19,7 +20,7 @@ from flexarm_msgs_cfg import cdr, contract, markers
 from flexarm_msgs_cfg.robot import COORD_NAMES, JOINT_NAMES, MODE_NAMES
 from flexarm_msgs_cfg.scenario import Scenario
 
-from .mcap_io import BagWriter, serialize
+from .mcap_io import BagWriter
 from .reader import scenario_metadata
 from ..sim.simulation import COL
 
@@ -66,7 +67,8 @@ def write_offline_mcap(path: Path, scen: Scenario, log: np.ndarray, period_ns: i
         w = bag.write
         every = markers.marker_every(1e9 / period_ns, contract.default("marker_rate"))
         model = scen.plant_model() if every else None
-        frame, scale = contract.default("marker_frame"), contract.default("marker_scale")
+        scale = contract.default("marker_scale")
+        marker_codec = markers.MarkerArrayCodec(contract.default("marker_frame"))
         for k, t_ns in enumerate(stamps):
             w(names[0], cdr.encode_clock(t_ns), t_ns, t_ns)
             w(names[1], js.encode(t_ns, position=theta[k], velocity=dtheta[k], effort=applied[k]),
@@ -77,7 +79,6 @@ def write_offline_mcap(path: Path, scen: Scenario, log: np.ndarray, period_ns: i
             w(names[5], fa.encode(tau[k]), t_ns, t_ns)
             if every and k % every == 0:
                 q = np.concatenate([theta[k], delta[k]])
-                w(names[6], serialize(markers.marker_array(model, q, t_ns, frame, scale)),
-                  t_ns, t_ns)
+                w(names[6], marker_codec.encode(model, q, t_ns, scale), t_ns, t_ns)
         counts = dict(bag.counts)
     return counts
