@@ -35,6 +35,12 @@ TARGETS = {  # key: (comparison, target, unit)
     "plant_tick_us_median": ("", "", "us (one real-time plant tick, ROS-free)"),
     "plant_tick_us_p99": ("", "", "us"),
     "plant_tick_us_mean": ("", "", "us (markers amortized)"),
+    "controller_state_us_median": ("", "", "us per state not answered (500 Hz under 1 kHz)"),
+    "controller_state_us_p99": ("", "", "us"),
+    "controller_answer_us_median": ("", "", "us per state answered (500 Hz under 1 kHz)"),
+    "controller_answer_us_p99": ("", "", "us"),
+    "controller_answer_single_us_median": ("", "", "us per state answered (1 kHz, 1 kHz)"),
+    "controller_answer_single_us_p99": ("", "", "us"),
     "lockstep_steps_per_s": (">=", "0.8 x pingpong", "steps/s"),
     "pingpong_steps_per_s": ("", "", "round trips/s"),
     "realtime_latency_p50_ms": ("", "", "ms"),
@@ -253,6 +259,10 @@ def run(which: set[str], quick: bool = False, plot_path=None, soak_duration: flo
         res["controller_feedback_us_median"] = controller_update_us(feedback=True)
     if "plant" in which:
         res.update(plant_tick_us(1000 if quick else 5000))
+    if "controller" in which:
+        # the controller node's Python per state and per answer, no DDS (bench_controller.py)
+        from .bench_controller import figures as controller_figures
+        res.update(controller_figures(5000 if quick else 20000))
     if "delay" in which:
         # the command path offline (issue 8): paper-3.2-sine, 1 kHz, sim/stability.py
         from ..sim.stability import bench_figures
@@ -308,8 +318,8 @@ def _check_json_path(path: Path) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="scripts/bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", required=True, metavar="PATH", help="write the figures here")
-    p.add_argument("--only", choices=("offline", "plant", "delay", "sweep", "ros", "estimator",
-                                        "soak"),
+    p.add_argument("--only", choices=("offline", "plant", "controller", "delay", "sweep",
+                                      "ros", "estimator", "soak"),
                    action="append", help="run only this group (repeatable; default: all but "
                    "soak, which takes three real-time runs, about 25 min at the default "
                    "--soak-duration)")
@@ -318,7 +328,8 @@ def main(argv=None) -> int:
                    "multi-rate run takes 60 s)")
     p.add_argument("--quick", action="store_true", help="shorter runs (a smoke check)")
     args = p.parse_args(argv)
-    which = set(args.only or ("offline", "plant", "delay", "sweep", "ros", "estimator"))
+    which = set(args.only or ("offline", "plant", "controller", "delay", "sweep", "ros",
+                              "estimator"))
     refused = _check_json_path(Path(args.json))    # before minutes of measuring, not after
     if refused:
         print(f"bench: --json {args.json}: {refused}", file=sys.stderr)
