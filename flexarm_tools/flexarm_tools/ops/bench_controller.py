@@ -6,8 +6,10 @@ state messages of the tick (joint_states, flexarm/elastic_states, as the plant n
 through `SampleAssembler.add_message`, then `ControlStep.update` (pairing, the supervisor, the
 multi-rate grid, `Controller.feedback`) and `ControlStep.stale`, and for an answered state the
 encode of its messages (`AnswerCodec.encode`) and `ControlStep.sent`. Clocks are made up (the
-receiver's and the ROS clock a fixed 0.2 ms after the stamp), so the figures are CPU time of
-the Python path alone: the publications themselves (rclpy, DDS) are not in them.
+receiver's and the ROS clock a fixed 0.2 ms after the stamp), and the figures are this thread's
+CPU time (CLOCK_THREAD_CPUTIME_ID: on a shared machine the time other processes run in between
+is not counted) of the Python path alone: the publications themselves (rclpy, DDS) are not in
+them.
 
 The states are an offline run of the scenario at the driver's rate (plausible values: the
 supervisor never stops). ``state``: a state not answered (multi-rate: every other one at 500 Hz
@@ -68,7 +70,7 @@ def node_step(scenario: str, controller_rate: float, feedback: bool = True):
     return ControlStep.from_settings(ctrl, sc, model, s), AnswerCodec()
 
 
-def run_states(step, codec, messages, clock=time.perf_counter_ns) -> tuple[list, list]:
+def run_states(step, codec, messages, clock=time.thread_time_ns) -> tuple[list, list]:
     """Feed ``messages`` through the node's path; (ns per state not answered, ns per state
     answered). Raises RuntimeError if an answer is not a command (the figures would time
     another path)."""
