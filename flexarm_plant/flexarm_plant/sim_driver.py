@@ -8,7 +8,10 @@ Real time, as hardware: at tick k the state x_k is sampled (and published), then
 the period [t_k, t_k+1] is `DriverTick.tick` at the driver's clock with x_k and t_k: a command
 acts from the first tick at or after its arrival on, never on an earlier period, and a feedback
 command is evaluated at every tick with the fresh state. A period is *missed* when the command
-in force from its tick on does not answer the sample just before (an older one is held).
+in force from its tick on does not answer the newest sample due for an answer (an older one is
+held): the sample just before, or with a controller that answers every m-th sample (multi-rate;
+m is found from the answered stamps, the smallest spacing of two in force one after the other)
+the newest of the m samples before.
 Lock-step: the answer to x_k is offered at tick k and applied over [t_k, t_k+1] (bypassing
 arrival times), so a run equals the offline simulator to the bit.
 
@@ -28,6 +31,8 @@ evaluated on that estimate x̂ (``x_driver``), as a real arm's driver must, neve
 """
 from __future__ import annotations
 
+import collections
+
 import math
 import time
 from dataclasses import dataclass, fields
@@ -44,6 +49,9 @@ from flexarm_plant.driver_estimate import DriverEstimate, DriverEstimateError
 from flexarm_plant.plant import Plant, PlantError
 from flexarm_plant.tick import Histogram, LatencyTracker, TickClock
 
+# samples whose stamps are kept for the missed-period count: a controller up to this many times
+# slower than the driver is counted right (more than any supported rate ratio)
+MISSED_WINDOW = 1024
 COMMAND_TOPICS = (  # (topic key, name, taken with command_input, with accept)
     ("feedback_command", contract.FEEDBACK_COMMAND, contract.COMMAND_INPUTS, ("feedback", "both")),
     ("effort_command", contract.EFFORT_COMMAND, ("effort_command", "both"), ("effort", "both")),
@@ -128,7 +136,8 @@ class SimulatedDriver:
         self.k = 0                        # samples taken
         self.error = ""
         self.last_stamp = 0               # stamp of the newest sample
-        self._prev_stamp = 0              # ... and of the one before it
+        self._stamps = collections.deque(maxlen=MISSED_WINDOW)   # of the newest samples
+        self._answered = (-1, 0)          # (stamp in force at the last tick, answer spacing ns)
         self.spent_ns = {}                # lock-step: wall time per part of a step, summed
         self.published = self.republished = 0   # joint_states (= elastic_states) messages
         self.sensing = sensing            # sensor mode: the driver's sensors and estimate
@@ -240,7 +249,8 @@ class SimulatedDriver:
         """Sample k is taken, stamped ``stamp_ns``: the newest sample; in sensor mode its
         readings and the driver's estimate of it (an estimator failure: `error`)."""
         self.k = k
-        self._prev_stamp, self.last_stamp = self.last_stamp, stamp_ns
+        self.last_stamp = stamp_ns
+        self._stamps.append(stamp_ns)
         self._sense(stamp_ns)
 
     def choose(self, now_ns: int, stamp_ns: int) -> np.ndarray:
@@ -259,9 +269,20 @@ class SimulatedDriver:
         self.input.guard.sample(stamp_ns, now)
         self.latency.published(stamp_ns, deadline_ns, mono_ns)
         self.choose(now, stamp_ns)
-        if k and self.driver.active_stamp_ns != self._prev_stamp:
-            self.missed += 1              # not the answer to sample k - 1: an older one held
+        if k and self._missed_at_this_tick():
+            self.missed += 1
         return self.input.entered_timeout
+
+    def _missed_at_this_tick(self) -> bool:
+        """The command in force answers a sample older than the newest one due (module
+        docstring); m, the controller's samples per answer, from the answers' spacing."""
+        active = self.driver.active_stamp_ns
+        last, spacing = self._answered
+        if active > last >= 0 and (spacing == 0 or active - last < spacing):
+            spacing = active - last
+        self._answered = (max(active, last), spacing)
+        m = max(1, min(round(spacing / self.dt_ns), len(self._stamps) - 1))
+        return active < self._stamps[-1 - m]
 
     def run_stats(self, wall_s: float) -> dict:
         """The run's statistics (stats_file): real time, `realtime_stats`; lock-step, the wall

@@ -243,6 +243,29 @@ def test_a_command_acts_from_the_tick_after_its_arrival_never_before(plant_and_x
     assert st["missed_periods"] == 1 and st["latency_ms"]["n"] == 1
 
 
+def test_a_slower_controller_misses_only_the_samples_it_answers_late(plant_and_x0):
+    """Multi-rate: a controller answering every 2nd sample. A tick whose command in force
+    answers the newest due sample (k - 1 or k - 2) is fresh; only an answer that did not come
+    in time counts as a missed period (the not-due samples are not)."""
+    plant, x0 = plant_and_x0
+    d = rt_driver(plant, x0)
+    answered_late = {6}                        # the answer to sample 6 comes after tick 8
+    for k in range(12):
+        if k:
+            assert d.advance(k, T0 + k * MS)
+        d.sampled(k, 100 * MS + k * MS, T0 + k * MS, T0 + k * MS)
+        if k % 2 == 0 and k not in answered_late:   # answers within the period
+            d.message("effort_command", cmd(100 * MS + k * MS, [0.1, 0.0]),
+                      T0 + k * MS + 300 * US)
+        if k == 8:
+            d.message("effort_command", cmd(106 * MS, [0.1, 0.0]), T0 + 8 * MS + 400 * US)
+    # ticks 1 ... 11: ticks 7 and 8 hold the answer to sample 4 where 6 was due; tick 2 is
+    # counted too: before two answers were in force the controller's spacing is not known
+    # (m = 1, as a single-rate one). The other 8 ticks are fresh (counting every tick whose
+    # command does not answer sample k - 1 gave 6: the not-due samples too)
+    assert d.missed == 3
+
+
 def test_feedback_is_evaluated_with_the_fresh_state_at_every_tick(plant_and_x0):
     plant, x0 = plant_and_x0
     d = rt_driver(plant, x0, accept="feedback")
