@@ -323,7 +323,7 @@ class PlantInput:
             g.command_timeout_ns, self.driver.hold_timeout_ns))
         if ok:
             g.accept_stamp(cmd.stamp_ns, now_ns)
-            self.driver.offer_feedback(cmd, now_ns)
+            self.driver.offer_feedback(cmd, now_ns, checked=True)   # (checked above)
         return ok, why
 
     def tick(self, now_ns: int, x, t_ns: int):
@@ -333,7 +333,7 @@ class PlantInput:
             if isinstance(self.answer, np.ndarray):
                 self.driver.offer_effort(self.answer, now_ns, self.awaited)
             else:
-                self.driver.offer_feedback(self.answer, now_ns)
+                self.driver.offer_feedback(self.answer, now_ns, checked=True)  # take_feedback
         tau = self.driver.tick(now_ns, x, t_ns)
         timeout = self.in_timeout and self.guard.accepted > 0
         self.entered_timeout = timeout and not self._was_timeout

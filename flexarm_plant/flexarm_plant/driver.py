@@ -111,6 +111,7 @@ class DriverTick:
             if not (isinstance(v, (int, np.integer)) and v >= 0):
                 raise ValueError(f"{name[:-3]}: must be >= 0, got {v!r} ns")
         self._lim = lim
+        self._lim0, self._lim1 = lim.tolist()   # the per-tick clamp on Python floats
         self._pending: list[_Pending] = []
         self._keys: list[int] = []          # arrival of each pending (sorted, for bisect)
         self.reset()
@@ -210,14 +211,15 @@ class DriverTick:
         return self._buffer(_Pending(int(arrival_ns), int(arrival_ns if stamp_ns is None
                                                           else stamp_ns), "effort", tau, None))
 
-    def offer_feedback(self, cmd: FeedbackCommand, arrival_ns: int
+    def offer_feedback(self, cmd: FeedbackCommand, arrival_ns: int, checked: bool = False
                        ) -> tuple[bool, Rejection | None]:
         """Buffer a feedback command arriving at ``arrival_ns``. Returns (accepted, the
-        `Rejection` or None)."""
+        `Rejection` or None). ``checked``: the caller found ``cmd.check()`` None already
+        (`PlantInput` checks each message once; the check is most of the intake's time)."""
         if self.accept == "effort":
             return self._reject(Rejection(Reject.KIND, "feedback commands are not accepted "
                                                        "(accept = effort)"))
-        bad = cmd.check()
+        bad = None if checked else cmd.check()
         if bad is not None:
             return self._reject(bad)
         return self._buffer(_Pending(int(arrival_ns), int(cmd.stamp_ns), "feedback", None, cmd))
@@ -300,17 +302,24 @@ class DriverTick:
                 if self.clock_horizon_ns is not None:
                     t_eval = min(t_eval, a.stamp_ns + self.clock_horizon_ns)
                 raw = a.cmd.torque(x, t_eval)
-            tau = np.minimum(np.maximum(raw, -self._lim), self._lim)
-            if not np.array_equal(tau, raw):
+            # np.minimum(np.maximum(raw, -lim), lim) per joint on Python floats (a tenth of
+            # the time on 2 values; the same bits, a NaN kept as numpy keeps it)
+            r0, r1 = raw.tolist()
+            l0, l1 = self._lim0, self._lim1
+            c0 = -l0 if r0 < -l0 else (l0 if r0 > l0 else r0)
+            c1 = -l1 if r1 < -l1 else (l1 if r1 > l1 else r1)
+            if not (c0 == r0 and c1 == r1):       # (not np.array_equal: NaN counts too)
                 self.clamped_ticks += 1
             if self._r < 1.0:
-                tau = self._r * tau
+                tau = np.array((self._r * c0, self._r * c1))
                 self.state = "ramping"
-            elif (not fresh and self._activated_now is not None
-                  and now_ns - self._activated_now > 1.5 * self._interval_ns):
-                self.state = "holding"
             else:
-                self.state = "running"
+                tau = np.array((c0, c1))
+                if (not fresh and self._activated_now is not None
+                        and now_ns - self._activated_now > 1.5 * self._interval_ns):
+                    self.state = "holding"
+                else:
+                    self.state = "running"
         if not fresh and a is not None:
             self.held_ticks += 1
         if self.state in ("ramping", "stopped") and self.ramps:

@@ -52,9 +52,11 @@ class Plant:
         """Integrate Gl. (2.11) over ``dt`` with the torque ``tau`` held (zero-order hold)."""
         x = np.ascontiguousarray(x, dtype=float)
         tau = np.ascontiguousarray(tau, dtype=float)
-        if x.shape != (2 * N,) or not np.all(np.isfinite(x)):
+        # finite checks on Python floats: np.all(np.isfinite(...)) on 12 values took a
+        # quarter of this method's time (exact, unlike a sum, which can overflow)
+        if x.shape != (2 * N,) or not all(map(math.isfinite, x.tolist())):
             raise PlantError(f"state: expected 12 finite values, got {x!r}")
-        if tau.shape != (2,) or not np.all(np.isfinite(tau)):
+        if tau.shape != (2,) or not all(map(math.isfinite, tau.tolist())):
             raise PlantError(f"tau: expected 2 finite values, got {tau!r}")
         out = np.empty(2 * N)
         status = self._step(self.model.kernel, x, tau, float(dt),

@@ -27,14 +27,19 @@ class Histogram:
     WIDTH = 10_000               # ns
 
     def __init__(self):
-        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
+        # a list, not a numpy array: `add` runs several times per real-time tick, and a
+        # numpy scalar index costs several times a list's
+        self.counts = [0] * (self.BINS + 1)
         self.n = 0
         self.total = 0
         self.max = 0
 
     def add(self, ns: int) -> None:
-        ns = max(int(ns), 0)
-        self.counts[min(ns // self.WIDTH, self.BINS)] += 1
+        ns = int(ns)
+        if ns < 0:
+            ns = 0
+        i = ns // self.WIDTH
+        self.counts[i if i < self.BINS else self.BINS] += 1
         self.n += 1
         self.total += ns
         if ns > self.max:
@@ -44,7 +49,8 @@ class Histogram:
         """In ms (bin centre); nan if empty."""
         if not self.n:
             return float("nan")
-        i = int(np.searchsorted(np.cumsum(self.counts), q / 100.0 * self.n))
+        i = int(np.searchsorted(np.cumsum(np.array(self.counts, dtype=np.int64)),
+                                q / 100.0 * self.n))
         return (min(i, self.BINS) + 0.5) * self.WIDTH * 1e-6
 
     def summary(self) -> dict:

@@ -248,3 +248,29 @@ def test_a_plain_effort_is_held_shorter_than_a_feedback_command():
     d.offer_feedback(fb(0), 0)
     _run(d, 12)
     assert d.state == "holding"
+
+
+@pytest.mark.parametrize("tau0, K", [
+    ((3.0, -2.0), None),                                  # inside the limits
+    ((25.0, -25.0), None),                                # beyond both
+    ((20.0, -3.0), None),                                 # exactly at them
+    ((-0.0, 0.0), None),                                  # signed zeros kept
+    # K (x - x0) overflows at x = 1e10 (the command itself is finite, `check` passes it)
+    ((0.0, 0.0), np.vstack([np.full(12, 1e300), np.full(12, -1e300)])),  # +-inf, clamped
+    ((0.0, 0.0), np.tile([1e300, -1e300] * 6, (2, 1))),   # inf - inf: NaN, kept (and counted)
+])
+def test_the_clamp_gives_numpys_bits(tau0, K):
+    """The per-tick clamp on Python floats equals np.minimum(np.maximum(raw, -lim), lim) to
+    the bit (signed zeros, infinities, NaN) and counts a clamp where numpy's differs from raw."""
+    lim = np.array([20.0, 3.0])
+    d = make(effort_limit=tuple(lim), clock_horizon_ns=None)
+    cmd = fb(0, tau0=tau0, K=np.zeros((2, 12)) if K is None else K, tau_t=(0.0, 0.0),
+             x0=np.zeros(12))
+    x = np.full(12, 10.0 if K is None else 1e10)
+    assert d.offer_feedback(cmd, arrival_ns=0)[0]
+    with np.errstate(over="ignore", invalid="ignore"):
+        raw = cmd.torque(x, 0)
+        got = d.tick(0, x, 0)
+    want = np.minimum(np.maximum(raw, -lim), lim)
+    assert got.dtype == np.float64 and got.tobytes() == want.tobytes()
+    assert d.clamped_ticks == (0 if np.array_equal(want, raw) else 1)

@@ -179,6 +179,25 @@ def test_plant_refuses_non_finite_state():
         plant.step(x, np.zeros(2), 1e-3)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_plant_refuses_a_non_finite_value_at_every_place_of_the_state(bad):
+    plant = Plant(load_robot())
+    for i in range(12):
+        x = np.concatenate([REST, np.zeros(6)])
+        x[i] = bad
+        with pytest.raises(PlantError, match="state: expected 12 finite"):
+            plant.step(x, np.zeros(2), 1e-3)
+
+
+def test_plant_takes_huge_finite_states_as_finite():
+    """The finite check does not overflow (a sum of these would be inf): whatever stops this
+    state, it is not the refusal of a non-finite input."""
+    plant = Plant(load_robot())
+    with pytest.raises(PlantError) as exc:
+        plant.step(np.full(12, 1.7e308), np.zeros(2), 1e-3)
+    assert "expected 12 finite" not in str(exc.value)
+
+
 def test_rest_is_an_equilibrium():
     plant = Plant(load_robot())
     x0 = np.concatenate([REST, np.zeros(6)])
