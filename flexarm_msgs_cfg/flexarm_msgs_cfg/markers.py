@@ -29,7 +29,7 @@ import numpy as np
 
 from .cdr import _Writer, split_stamp
 from .robot import RobotModel
-from .shape import arm_shape
+from .shape import ArmShape, arm_shape
 
 NAMESPACE = "flexarm"
 LINE_STRIP, SPHERE_LIST = 4, 7   # visualization_msgs/Marker's constants (no rclpy import here)
@@ -38,14 +38,17 @@ COLORS = ((0.12, 0.47, 0.71, 1.0), (1.0, 0.50, 0.05, 1.0), (0.2, 0.2, 0.2, 1.0),
           (0.6, 0.6, 0.6, 0.5))
 
 
-def arm_points(model: RobotModel, q, scale: float = 1.0, n: int = 20):
-    """(link1 (n, 2), link2 (n, 2), rigid arm (3, 2)) of the arm at q, deflections x scale."""
+def arm_points(model: RobotModel, q, scale: float = 1.0, n: int = 20, shapes=None):
+    """(link1 (n, 2), link2 (n, 2), rigid arm (3, 2)) of the arm at q, deflections x scale.
+    ``shapes``: (`ArmShape` (model, n), `ArmShape` (model, 2)) to reuse (the same bits)."""
     q = np.asarray(q, float).copy()
     q[2:] *= scale
-    p1, p2 = arm_shape(model, q, n)
+    shape_n, shape_2 = shapes or (lambda v: arm_shape(model, v, n),
+                                  lambda v: arm_shape(model, v, 2))
+    p1, p2 = shape_n(q)
     r = q.copy()
     r[2:] = 0.0
-    r1, r2 = arm_shape(model, r, 2)
+    r1, r2 = shape_2(r)
     return p1, p2, np.vstack([r1[0], r1[-1], r2[-1]])
 
 
@@ -88,8 +91,9 @@ class MarkerArrayCodec:
     """Serialized visualization_msgs/MarkerArray of `marker_array` (XCDR1 little endian, zero
     padding: the bytes rosbags' serialize_cdr gives for that message, as the offline simulator
     recorded them), with ``frame_id`` and ``n`` points per link fixed. The template is built
-    once; `encode` writes the four stamps and the points' x, y into a copy of it. (Building the
-    rclpy message took ~2.8 ms at 30 Hz in the 1 kHz plant node, making that tick late.)
+    once; `encode` writes the four stamps and the points' x, y (`ArmShape`: `arm_shape` with its
+    set-up done once) into a copy of it. (Building the rclpy message took ~2.8 ms at 30 Hz in
+    the 1 kHz plant node, making that tick late.)
 
     Layout of each Marker (Jazzy): header (stamp, frame_id), ns, id, type, action, pose (7
     float64), scale (3 float64), color (4 float32), lifetime, frame_locked, points (count, then
@@ -141,6 +145,7 @@ class MarkerArrayCodec:
         self.template = bytes(w.buf)
         self._buf = bytearray(self.template)
         self._stamps = tuple(stamps)
+        self._shapes = None                            # ArmShapes of the model last drawn
         self._xy = [np.frombuffer(self._buf, "<f8", count=3 * c, offset=o).reshape(c, 3)[:, :2]
                     for o, c in points]
 
@@ -149,7 +154,9 @@ class MarkerArrayCodec:
         sec, nsec = split_stamp(stamp_ns)
         for off in self._stamps:
             struct.pack_into("<iI", self._buf, off, sec, nsec)
-        p1, p2, rigid = arm_points(model, q, scale, self.n)
+        if self._shapes is None or self._shapes[0].model is not model:
+            self._shapes = (ArmShape(model, self.n), ArmShape(model, 2))
+        p1, p2, rigid = arm_points(model, q, scale, self.n, self._shapes)
         xy = self._xy
         xy[0][:] = p1
         xy[1][:] = p2

@@ -108,3 +108,44 @@ def tip_position(model: RobotModel, q):
     tx, ty = _rot(Q[:, 0] + dw1e + Q[:, 1], model.link2.l, w2e)
     p = np.stack([ex + tx, ey + ty], axis=-1)
     return p[0] if q.ndim == 1 else p
+
+
+class ArmShape:
+    """`arm_shape` of one state for a fixed model and ``n``, to the bit, with what depends only
+    on them (the grids, the Hermite basis, the tip mode values) computed once: the plant node
+    draws the arm at 30 Hz inside its 1 kHz loop, where `arm_shape` cost about a millisecond.
+    The same numpy operations on the same shapes as `arm_shape` and `hermite_deflection`
+    (matmul and sin/cos included), minus the unused w' and the repeated set-up."""
+
+    def __init__(self, model: RobotModel, n: int = 20):
+        self.model, self.n = model, n
+        self._links = []
+        for link in (model.link1, model.link2):
+            x = np.linspace(0.0, link.l, n)
+            s = x / link.l
+            self._links.append((link.l, np.asarray(link.phi_e, float),
+                                np.asarray(link.dphi_e, float), x[None, :],
+                                3 * s ** 2 - 2 * s ** 3, s ** 3 - s ** 2))
+
+    def __call__(self, q):
+        """(link1_points, link2_points), each (n, 2), of one q (6 values)."""
+        Q = np.asarray(q, float).reshape(1, 6)
+        (l1, phi1, dphi1, x1, a1, b1), (l2, phi2, dphi2, x2, a2, b2) = self._links
+        th1, th2 = Q[:, 0:1], Q[:, 1:2]
+        d1, d2 = Q[:, 2:4], Q[:, 4:6]
+        w1e, dw1e = d1 @ phi1, d1 @ dphi1
+        w2e, dw2e = d2 @ phi2, d2 @ dphi2
+        w1 = w1e[:, None] * a1 + dw1e[:, None] * l1 * b1
+        w2 = w2e[:, None] * a2 + dw2e[:, None] * l2 * b2
+        c1, s1 = np.cos(th1), np.sin(th1)
+        link1 = np.empty((self.n, 2))
+        link1[:, 0] = (c1 * x1 - s1 * w1)[0]
+        link1[:, 1] = (s1 * x1 + c1 * w1)[0]
+        tip = w1e[:, None]
+        ex, ey = c1 * l1 - s1 * tip, s1 * l1 + c1 * tip
+        ang = th1 + dw1e[:, None] + th2
+        c2, s2 = np.cos(ang), np.sin(ang)
+        link2 = np.empty((self.n, 2))
+        link2[:, 0] = (ex + (c2 * x2 - s2 * w2))[0]
+        link2[:, 1] = (ey + (s2 * x2 + c2 * w2))[0]
+        return link1, link2

@@ -2,7 +2,7 @@
 are exactly what an independent serializer (rosbags, its Jazzy typestore) gives for the
 MarkerArray of the module docstring, for several states, scales, frames and stamps, with one
 codec reused (nothing of an earlier message stays in a later one); they read back to the arm's
-points; and they equal what the offline simulator recorded before (rclpy's `marker_array`
+points (`ArmShape`, arm_shape with its set-up cached, gives arm_shape's bits); and they equal what the offline simulator recorded before (rclpy's `marker_array`
 through mcap_io.serialize), so run.mcap files keep their bytes."""
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from flexarm_msgs_cfg import markers
 from flexarm_msgs_cfg.scenario import load_scenario
+from flexarm_msgs_cfg.shape import ArmShape, arm_shape
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
 T = STORE.types
@@ -100,3 +101,17 @@ def test_codec_bytes_equal_what_the_offline_simulator_recorded_before(model):
         for stamp in (0, 33_000_000, 1_734_400_123_456_789):
             assert codec.encode(model, q, stamp, 1.0) == serialize(
                 markers.marker_array(model, q, stamp, "world", 1.0))
+
+
+@pytest.mark.parametrize("n", [20, 2, 7])
+def test_arm_shape_cached_gives_arm_shapes_bits(model, n):
+    """Random states over the whole circle, deflections from 1e-9 m to 0.1 m, signed zeros."""
+    rng = np.random.default_rng(n)
+    f = ArmShape(model, n)
+    qs = [np.array([0.0, -0.0, 0.0, -0.0, 0.0, -0.0])] + [
+        np.concatenate([rng.uniform(-2 * np.pi, 2 * np.pi, 2),
+                        rng.normal(size=4) * 10.0 ** rng.uniform(-9, -1)]) for _ in range(300)]
+    for q in qs:
+        want, got = arm_shape(model, q, n), f(q)
+        for w, g in zip(want, got):
+            assert g.shape == (n, 2) and g.tobytes() == w.tobytes(), q
