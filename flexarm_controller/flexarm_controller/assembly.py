@@ -23,6 +23,8 @@ delta_d, delta_d' restart from the measured delta, delta'; theta_d(t) goes on.
 """
 from __future__ import annotations
 
+import math
+import struct
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -36,6 +38,7 @@ from flexarm_msgs_cfg.robot import COORD_NAMES, JOINT_NAMES, MODE_NAMES, N
 from .controller import Controller, ControllerError
 from .supervisor import StateSupervisor
 
+_HDR = 4                     # CDR encapsulation header: a message's stamp follows it
 MAX_PENDING = 64             # stamps buffered while waiting for their other half
 
 
@@ -46,6 +49,7 @@ class Sample:
     q: np.ndarray
     q_dot: np.ndarray
     restarted: bool = False      # lock-step: the stamps went back (the plant restarted)
+    x: np.ndarray | None = None  # [q, q'] (`SampleAssembler.take`: q and q_dot are its views)
 
 
 class SampleAssembler:
@@ -75,21 +79,25 @@ class SampleAssembler:
         Raises `cdr.CdrError` (its ``reason``: malformed, names, length)."""
         codec = self._codecs[part]
         if codec.is_own_layout(data):
-            stamp, f = codec.decode(data)
+            # one check, then floats at fixed offsets (`take` builds the sample's arrays)
+            stamp, v = codec.decode_own(data)
+            if stamp != skip_stamp:
+                n = codec.n
+                self.add(stamp, part, v[:n], v[n:])
+            return stamp
+        rec = cdr.decode_joint_state(data)
+        if part == 1 and len(rec.velocity) == 0:     # a driver without delta': estimated
+            stamp, f = self._delta_only.select(rec)
+            f = {"position": f["position"], "velocity": None}
         else:
-            rec = cdr.decode_joint_state(data)
-            if part == 1 and len(rec.velocity) == 0:     # a driver without delta': estimated
-                stamp, f = self._delta_only.select(rec)
-                f = {"position": f["position"], "velocity": None}
-            else:
-                stamp, f = codec.select(rec)
+            stamp, f = codec.select(rec)
         if stamp != skip_stamp:
             self.add(stamp, part, f["position"], f["velocity"])
         return stamp
 
     def add(self, stamp_ns: int, part: int, position, velocity) -> None:
         """Buffer half a sample: ``part`` 0 = joint (theta, theta'), 1 = elastic (delta, delta';
-        ``velocity`` None: estimated when the sample is taken)."""
+        ``velocity`` None: estimated when the sample is taken); arrays or tuples of floats."""
         entry = self.pending.get(stamp_ns)
         if entry is None:
             if len(self.pending) >= self.max_pending:
@@ -103,32 +111,47 @@ class SampleAssembler:
         a complete sample stamped before the last one taken comes first, alone (newer ones
         wait for the next `take`): stamps that went back are the supervisor's to see, even
         when newer samples arrived with them."""
-        complete = [s for s, e in self.pending.items() if e[0] is not None and e[1] is not None]
-        if not complete:
-            return None
-        back = [s for s in complete if self.last_seen is not None and s < self.last_seen] \
-            if not self.lockstep else []
-        best = min(back) if back else max(complete)
-        (theta, theta_dot), (delta, delta_dot) = self.pending.pop(best)
-        if not back:
-            for s in [s for s in self.pending if s < best]:
-                self.superseded += 1     # an older sample (or half of one) never looked at
-                del self.pending[s]
+        pending = self.pending
+        if len(pending) == 1:
+            # the usual case (both halves of one tick, nothing older): the general case's
+            # result without its three list passes
+            ((best, entry),) = pending.items()
+            if entry[0] is None or entry[1] is None:
+                return None
+            pending.clear()
+        else:
+            complete = [s for s, e in pending.items() if e[0] is not None and e[1] is not None]
+            if not complete:
+                return None
+            back = [s for s in complete if self.last_seen is not None and s < self.last_seen] \
+                if not self.lockstep else []
+            best = min(back) if back else max(complete)
+            entry = pending.pop(best)
+            if not back:
+                for s in [s for s in pending if s < best]:
+                    self.superseded += 1     # an older sample (or half of one) never looked at
+                    del pending[s]
+        (theta, theta_dot), (delta, delta_dot) = entry
         restarted = self.lockstep and self.last_seen is not None and best < self.last_seen
         if restarted:
             self.restarts += 1
             self._prev_delta = None
-        q, q_dot = np.empty(N), np.empty(N)
-        q[:2], q[2:] = theta, delta
-        q_dot[:2] = theta_dot
-        q_dot[2:] = self._delta_rate(best, delta) if delta_dot is None else delta_dot
-        return Sample(best, q, q_dot, restarted)
+        if type(theta) is type(theta_dot) is type(delta) is type(delta_dot) is tuple:
+            # our own layout (`add_message`): one array of [q, q'] from the floats
+            x = np.array(theta + delta + theta_dot + delta_dot, float)
+        else:
+            x = np.empty(2 * N)
+            x[:2], x[2:N] = theta, delta
+            x[N:N + 2] = theta_dot
+            x[N + 2:] = self._delta_rate(best, delta) if delta_dot is None else delta_dot
+        return Sample(best, x[:N], x[N:], restarted, x)
 
     def seen(self, sample: Sample) -> None:
         """``sample`` was looked at (not refused as from the future): the reference of restart
         detection and of the next delta' difference."""
-        if np.isfinite(sample.q[2:]).all():
-            self._prev_delta = (sample.stamp_ns, sample.q[2:].copy())
+        delta = sample.q[2:]
+        if all(map(math.isfinite, delta.tolist())):     # (np.isfinite: 4x the time)
+            self._prev_delta = (sample.stamp_ns, delta.copy())
         self.last_seen = sample.stamp_ns
 
     def _delta_rate(self, stamp: int, delta) -> np.ndarray:
@@ -144,22 +167,77 @@ class SampleAssembler:
                 "delta_rate_estimated": self.estimated_rates}
 
 
+def _floats(values) -> list:
+    """``values`` flat (row-major) as Python floats, for struct (ndarray.tolist: one C loop)."""
+    if type(values) is not np.ndarray:
+        values = np.asarray(values, float)
+    return values.ravel().tolist()
+
+
+def _packer(template: bytes, parts) -> tuple[struct.Struct, list]:
+    """One `struct.Struct` for a whole message of fixed layout: ``parts`` [(offset, code,
+    bytes)] are the variable fields in order, the template's bytes before, between and after
+    them become fixed-length string fields (their values, ``consts``: len(parts) + 1 of them,
+    b"" where two parts touch)."""
+    fmt, consts, at = "<", [], 0
+    for off, code, size in parts:
+        if off < at:
+            raise ValueError(f"overlapping fields at byte {off}")
+        fmt += f"{off - at}s{code}"
+        consts.append(template[at:off])
+        at = off + size
+    fmt += f"{len(template) - at}s"
+    consts.append(template[at:])
+    st = struct.Struct(fmt)
+    if st.size != len(template):
+        raise ValueError(f"layout of {st.size} bytes for a template of {len(template)}")
+    return st, consts
+
+
 class AnswerCodec:
     """The serialized messages of an answer, as (topic key, bytes) in publication order: the
     feedback command first (a driver taking both applies it, not the plain effort of the same
-    stamp), flexarm/effort_command, effort_controller/commands, flexarm/desired_state."""
+    stamp), flexarm/effort_command, effort_controller/commands, flexarm/desired_state.
+
+    The layouts are the cdr codecs' templates (`cdr.FeedbackCodec`, `cdr.JointStateCodec`,
+    `cdr.Float64ArrayCodec`), each precomputed once as one `struct.Struct` over the whole
+    message (`_packer`), so an answer is one stamp split and one pack per message, no template
+    copy and numpy view per field (the same bytes: tests/unit/test_assembly.py)."""
 
     def __init__(self):
-        self.cmd = cdr.JointStateCodec(JOINT_NAMES, ("effort",))
-        self.des = cdr.JointStateCodec(COORD_NAMES, ("position", "velocity"))
-        self.arr = cdr.Float64ArrayCodec(2)
+        from flexarm_msgs_cfg.feedback import STATE_NAMES
+        stamp = (_HDR, "iI", 8)
+        cmd = cdr.JointStateCodec(JOINT_NAMES, ("effort",))
+        self._cmd, self._cmd_c = _packer(cmd.template,
+                                         [stamp, (cmd.offsets["effort"], "2d", 16)])
+        des = cdr.JointStateCodec(COORD_NAMES, ("position", "velocity"))
+        self._des, self._des_c = _packer(
+            des.template, [stamp] + [(des.offsets[f], f"{N}d", 8 * N) for f in des.fields])
+        arr = cdr.Float64ArrayCodec(2)
+        self._arr, self._arr_c = _packer(arr.encode((0.0, 0.0)), [(arr.offset, "2d", 16)])
+        fb = cdr.FeedbackCodec(JOINT_NAMES, STATE_NAMES)
+        self._fb, self._fb_c = _packer(fb.template, [stamp] + [
+            (fb.offsets[a], f"{fb.lengths[a]}d", 8 * fb.lengths[a]) for a in fb.ARRAYS])
 
     def encode(self, stamp: int, tau, q_d=None, q_dot_d=None, feedback=None) -> list:
-        out = [] if feedback is None else [("feedback_command", cdr.encode_feedback(feedback))]
-        out += [("effort_command", self.cmd.encode(stamp, effort=tau)),
-                ("effort_controller_commands", self.arr.encode(tau))]
+        sec, nsec = cdr.split_stamp(stamp)
+        t = _floats(tau)
+        out = []
+        if feedback is not None:
+            c = self._fb_c
+            fs = (sec, nsec) if feedback.stamp_ns == stamp else cdr.split_stamp(feedback.stamp_ns)
+            out.append(("feedback_command", self._fb.pack(
+                c[0], *fs, c[1], *_floats(feedback.tau0), c[2], *_floats(feedback.x0), c[3],
+                *_floats(feedback.K), c[4], *_floats(feedback.tau_t), c[5])))
+        c = self._cmd_c
+        out.append(("effort_command", self._cmd.pack(c[0], sec, nsec, c[1], *t, c[2])))
+        c = self._arr_c
+        out.append(("effort_controller_commands", self._arr.pack(c[0], *t, c[1])))
         if q_d is not None:
-            out.append(("desired_state", self.des.encode(stamp, position=q_d, velocity=q_dot_d)))
+            c = self._des_c
+            out.append(("desired_state", self._des.pack(
+                c[0], sec, nsec, c[1], *_floats(q_d), c[2],
+                *(_floats(q_dot_d) if q_dot_d is not None else [0.0] * N), c[3])))
         return out
 
 
@@ -409,13 +487,13 @@ class ControlStep:
                         f"stopped ({sup.fault}{', latched: needs set_active' if latched else ''})"
                         f" at the state stamped {stamp} ns: {how}, then no commands until "
                         f"{'deactivate/activate' if latched else 'valid states return'}"))
-            a = self._ramp_answer(stamp, clock, np.r_[q, q_dot], log) if soft else \
+            a = self._ramp_answer(stamp, clock, np.concatenate((q, q_dot)), log) if soft else \
                 Answer("stop", stamp, tau=np.zeros(2), log=log)
             a.event = f"stopped: {sup.fault}"
             return a
         if outcome == "hold":
             if self._ramp is not None:
-                return self._ramp_answer(stamp, clock, np.r_[q, q_dot], log)
+                return self._ramp_answer(stamp, clock, np.concatenate((q, q_dot)), log)
             return Answer("hold", stamp, log=log)
         self._ramp = None
         if outcome == "command" and not due:
@@ -454,7 +532,9 @@ class ControlStep:
             if self.feedback:
                 # tau0 is update's tau to the bit; K, tau_t at the controller state of the sample
                 tau, K, tau_t, _internals, q_d, q_dot_d = self.controller.feedback(t, q, q_dot)
-                fb = FeedbackCommand(stamp, tau, np.r_[q, q_dot], K, tau_t)
+                x0 = sample.x if (sample.x is not None and q is sample.q) else \
+                    np.concatenate((q, q_dot))        # (np.r_: 6x the time)
+                fb = FeedbackCommand(stamp, tau, x0, K, tau_t)
             else:
                 tau, _internals, q_d, q_dot_d = self.controller.update(t, q, q_dot)
         except ControllerError as exc:

@@ -272,6 +272,18 @@ class JointStateCodec:
         edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.view(np.int8), [0]])))
         self._fixed_bytes = [(int(a), int(b), self.template[a:b])
                              for a, b in zip(edges[::2], edges[1::2])]
+        # the same comparison as one masked integer compare (the encapsulation's first two
+        # bytes too): one C-level pass over the message instead of a slice per range
+        mask[0:2] = True
+        self._layout_mask = int.from_bytes(np.where(mask, 0xFF, 0).astype(np.uint8).tobytes(),
+                                           "little")
+        self._layout_ref = int.from_bytes(self.template, "little") & self._layout_mask
+        # our layout's stamp and required doubles in one unpack (the bytes in between skipped)
+        fmt, at = "<iI", _HDR + 8
+        for f in self.required:
+            fmt += f"{self.offsets[f] - at}x{n}d"
+            at = self.offsets[f] + 8 * n
+        self._own = struct.Struct(fmt)
 
     # -- encode ---------------------------------------------------------------------------
     def encode(self, stamp_ns: int, **values) -> bytes:
@@ -285,13 +297,17 @@ class JointStateCodec:
 
     # -- decode ---------------------------------------------------------------------------
     def is_own_layout(self, buf) -> bool:
-        """True if ``buf`` has exactly this codec's layout (stamp and values may differ)."""
-        if len(buf) != self.size or buf[0:2] != ENCAP_CDR_LE:
-            return False
-        for a, b, ref in self._fixed_bytes:
-            if buf[a:b] != ref:
-                return False
-        return True
+        """True if ``buf`` has exactly this codec's layout (stamp and values may differ): its
+        length, encapsulation, frame_id, names and counts, alignment padding not compared."""
+        return (len(buf) == self.size
+                and int.from_bytes(buf, "little") & self._layout_mask == self._layout_ref)
+
+    def decode_own(self, buf) -> tuple[int, tuple]:
+        """(stamp_ns, the ``required`` fields' values as floats, field after field) of a
+        message `is_own_layout` accepted (not checked again here: a node's subscription
+        checks once, then reads)."""
+        v = self._own.unpack_from(buf, _HDR)
+        return v[0] * _NS + v[1], v[2:]
 
     def decode(self, buf) -> tuple[int, dict]:
         """(stamp_ns, {field: float64 array of len(names)}) or `CdrError`."""

@@ -378,3 +378,70 @@ def test_deactivation_ramps_and_stale_stop_keeps_the_stamp():
     step.sent(a.stamp_ns, a.tau)
     a = step.stale(20 * MS + step.supervisor.stale_ns + 1)
     assert a.kind == "stop" and a.stamp_ns == t0 + 20 * MS       # the last answered stamp
+
+
+# ---------------------------------------------------------------------------- the node's bytes
+def test_own_layout_messages_give_the_samples_of_their_values():
+    """The plant's own messages (the fast path: floats at fixed offsets) give the sample, bit
+    for bit, that the general parser's arrays give, and a driver's message in another layout
+    next to one of ours pairs with it."""
+    from flexarm_msgs_cfg import contract
+    js = cdr.JointStateCodec(JOINT_NAMES, contract.TOPICS["joint_states"].fields)
+    es = cdr.JointStateCodec(MODE_NAMES, contract.TOPICS["elastic_states"].fields)
+    rng = np.random.default_rng(8)
+    fast = SampleAssembler(lockstep=False, stale_ns=STALE)
+    slow = SampleAssembler(lockstep=False, stale_ns=STALE)
+    for k in range(5):
+        x = rng.normal(size=12) * 10.0 ** rng.integers(-6, 3, size=12)
+        stamp = 10 ** 9 + k * MS
+        a = js.encode(stamp, position=x[0:2], velocity=x[6:8], effort=rng.normal(size=2))
+        b = es.encode(stamp, position=x[2:6], velocity=x[8:12])
+        assert fast.add_message(0, a) == fast.add_message(1, b) == stamp
+        for part, data in ((0, a), (1, b)):
+            rec = cdr.decode_joint_state(data)
+            slow.add(stamp, part, rec.position, rec.velocity)
+        s, r = fast.take(), slow.take()
+        assert s.stamp_ns == r.stamp_ns == stamp
+        assert s.q.dtype == s.q_dot.dtype == np.float64 and s.q.shape == s.q_dot.shape == (6,)
+        assert s.q.tobytes() + s.q_dot.tobytes() == x.tobytes()
+        assert r.q.tobytes() + r.q_dot.tobytes() == x.tobytes()
+        fast.seen(s)
+        slow.seen(r)
+    # mixed: joint_states from another writer (names reversed), elastic_states ours
+    other = cdr.encode_joint_state(7, list(reversed(JOINT_NAMES)), position=(2.0, 1.0),
+                                   velocity=(4.0, 3.0))
+    fast.add_message(0, other)
+    fast.add_message(1, es.encode(7, position=DELTA, velocity=DELTA_DOT))
+    s = fast.take()
+    np.testing.assert_array_equal(s.q, np.r_[1.0, 2.0, DELTA])
+    np.testing.assert_array_equal(s.q_dot, np.r_[3.0, 4.0, DELTA_DOT])
+
+
+def test_answer_bytes_are_the_codecs():
+    """AnswerCodec's precomputed layouts write exactly the bytes of the cdr codecs (the topic
+    contract's messages), for commands, ramps and zero stops."""
+    from flexarm_controller.assembly import AnswerCodec
+    from flexarm_msgs_cfg.feedback import FeedbackCommand
+    from flexarm_msgs_cfg.robot import COORD_NAMES
+    codec = AnswerCodec()
+    cmd = cdr.JointStateCodec(JOINT_NAMES, ("effort",))
+    des = cdr.JointStateCodec(COORD_NAMES, ("position", "velocity"))
+    arr = cdr.Float64ArrayCodec(2)
+    rng = np.random.default_rng(4)
+    for stamp in (0, 999_999_999, 1_797_065_755_861_329_766):
+        tau, q_d, q_dot_d = rng.normal(size=2), rng.normal(size=6), rng.normal(size=6)
+        fb = FeedbackCommand(stamp, tau.copy(), rng.normal(size=12), rng.normal(size=(2, 12)),
+                             rng.normal(size=2))
+        got = codec.encode(stamp, tau, q_d, q_dot_d, fb)
+        want = [("feedback_command", cdr.encode_feedback(fb)),
+                ("effort_command", cmd.encode(stamp, effort=tau)),
+                ("effort_controller_commands", arr.encode(tau)),
+                ("desired_state", des.encode(stamp, position=q_d, velocity=q_dot_d))]
+        assert got == want
+        back = cdr.decode_feedback(got[0][1])
+        assert back.K.tobytes() == fb.K.tobytes() and back.x0.tobytes() == fb.x0.tobytes()
+    # a stop's zero (a tuple, no desired state, no feedback command)
+    assert codec.encode(5, (0.0, 0.0)) == [("effort_command", cmd.encode(5, effort=(0.0, 0.0))),
+                                           ("effort_controller_commands", arr.encode((0.0, 0.0)))]
+    with pytest.raises(cdr.CdrError):
+        codec.encode(2 ** 31 * 10 ** 9, (0.0, 0.0))       # beyond builtin_interfaces/Time

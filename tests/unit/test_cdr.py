@@ -137,6 +137,36 @@ def test_wrong_messages_rejected_with_reason(names, values, why):
         codec.decode(b)
 
 
+@pytest.mark.parametrize("names,fields", LAYOUTS)
+def test_own_layout_is_every_structural_byte_and_no_padding(names, fields):
+    """The fast path takes a message only when every byte but the stamp, the values and the
+    alignment padding (any bytes from other writers) is our template's, and reads it as the
+    general parser does."""
+    codec = cdr.JointStateCodec(names, fields)
+    good = codec.encode(1_234_567_890_123, **_values(names, fields, np.random.default_rng(3)))
+    free = set(range(cdr._HDR, cdr._HDR + 8))          # the stamp
+    for f, off in codec.offsets.items():
+        free |= set(range(off, off + 8 * len(names)))  # the values
+    padding = {i for a, b in codec.padding for i in range(a, b)}
+    free |= padding | {2, 3}                           # encapsulation options: not compared
+    for i in range(len(good)):
+        b = bytearray(good)
+        b[i] ^= 0x5A
+        assert codec.is_own_layout(bytes(b)) == (i in free), i
+    noisy = bytearray(good)
+    for i in padding:
+        noisy[i] = 0xEE
+    assert codec.is_own_layout(bytes(noisy))
+    assert not codec.is_own_layout(good + b"\0") and not codec.is_own_layout(good[:-1])
+    stamp, got = codec.decode(bytes(noisy))
+    rec = cdr.decode_joint_state(bytes(noisy))
+    stamp_own, values = codec.decode_own(bytes(noisy))
+    assert stamp_own == stamp == rec.stamp_ns
+    want = [v for f in codec.required for v in getattr(rec, f).tolist()]
+    assert [struct.pack("<d", v) for v in values] == [struct.pack("<d", v) for v in want]
+    assert all(type(v) is float for v in values)
+
+
 def test_truncated_and_garbage_never_crash():
     codec = cdr.JointStateCodec(MODE_NAMES, ("position", "velocity"))
     good = codec.encode(42, position=[1, 2, 3, 4], velocity=[5, 6, 7, 8])
