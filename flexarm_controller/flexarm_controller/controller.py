@@ -89,7 +89,7 @@ class Controller:
 
     def desired(self, t: float) -> np.ndarray:
         """[theta_d, theta_d', theta_d''] at absolute time t."""
-        return self.trajectory(t - self.t_origin, self._traj)
+        return self.trajectory.eval_into(t - self.t_origin, self._traj)
 
     def update(self, t: float, q, q_dot):
         """One sample at time t: returns (tau (2), internals (20), q_d (6), q_dot_d (6)).

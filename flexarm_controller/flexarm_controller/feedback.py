@@ -160,7 +160,6 @@ class FeedbackLaw:
         """One sample at time t: (tau0 (2), K (2, 12), tau_t (2), internals (20), q_d (6),
         q_dot_d (6)); tau0, internals, q_d, q_dot_d are update's. Raises ControllerError as
         update."""
-        from .controller import ControllerError
         c = self.ctrl
         q = np.ascontiguousarray(q, dtype=float)
         q_dot = np.ascontiguousarray(q_dot, dtype=float)
@@ -168,13 +167,15 @@ class FeedbackLaw:
             raise ValueError(f"q, q_dot: expected 6 values each, got {q.shape} and {q_dot.shape}")
         traj = c.desired(t)
         tr = c.trajectory
-        tr(t - c.t_origin - T_STEP, self._tm)
-        tr(t - c.t_origin + T_STEP, self._tp)
+        tr.eval_into(t - c.t_origin - T_STEP, self._tm)
+        tr.eval_into(t - c.t_origin + T_STEP, self._tp)
         status = self._step(c.model.kernel, c.gains, self.gains_d, c.state,
                             float(t - c.t_start), T_STEP, q, q_dot, traj, self._tm, self._tp,
                             X_TYP, self.follow, c.out, c.work, self._scratch, self._scratch_out, self._K,
                             self._tau_t, self._fw)
-        raise_for(status, ControllerError, q, "controller's model: ")
+        if status != OK:      # (the import only then: one per sample cost a microsecond)
+            from .controller import ControllerError
+            raise_for(status, ControllerError, q, "controller's model: ")
         out = c.out
         return (out.tau.copy(), self._K.copy(), self._tau_t.copy(), out.internals.copy(),
                 out.q_d.copy(), out.q_dot_d.copy())

@@ -48,11 +48,12 @@ was held is looked at again (a lock-step plant re-publishes the state it waits f
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from flexarm_msgs_cfg.jit import njit
+from flexarm_msgs_cfg.jit import bind, njit
 from flexarm_msgs_cfg.kernels import ldl_factor
 
 SELF_RESETTING = ("stale", "nonfinite", "stamp_backwards")
@@ -109,6 +110,9 @@ class StateSupervisor:
             self._h_args = (np.ascontiguousarray(A0), np.ascontiguousarray(A1),
                             np.ascontiguousarray(self.model.B, float))
             self._h_work = (np.empty((6, 6)), np.empty((6, 6)))
+            # the compiled entry point for these types: no per-call dispatch (jit.bind)
+            self._h_call = bind(_definite_above, *self._h_args, np.zeros(6), 0.0,
+                                *self._h_work)
             self._near_indefinite(np.zeros(6))        # compile (or load) now, not mid-run
 
     @property
@@ -122,8 +126,10 @@ class StateSupervisor:
 
     def _near_indefinite(self, q) -> bool:
         """lambda_min(H(q)) < h_min (a NaN in H counts as lost)."""
-        return not _definite_above(*self._h_args, np.asarray(q, float), self.h_min,
-                                   *self._h_work)
+        A0, A1, B = self._h_args
+        H, L = self._h_work
+        return not self._h_call(A0, A1, B, np.ascontiguousarray(q, dtype=float), self.h_min,
+                                H, L)
 
     @property
     def stale_ns(self) -> int:
@@ -156,15 +162,19 @@ class StateSupervisor:
         repeat = stamp_ns == self._last_stamp
         if repeat and self._last_outcome in ANSWERED:
             return "duplicate"
-        if not all(math.isfinite(v) for v in q) or not all(math.isfinite(v) for v in q_dot):
+        # the checks on plain floats (numpy scalars cost several times as much per operation;
+        # the same IEEE operations in the same order, so the same results)
+        qf = q.tolist() if type(q) is np.ndarray else [float(v) for v in q]
+        vf = q_dot.tolist() if type(q_dot) is np.ndarray else [float(v) for v in q_dot]
+        if not all(map(math.isfinite, qf)) or not all(map(math.isfinite, vf)):
             return self._stop("nonfinite")
         if stamp_ns < self._last_stamp:
             self._last_stamp = stamp_ns          # the new reference (a restart of the stamps)
             return self._stop("stamp_backwards")
         self._last_stamp = stamp_ns
-        if math.sqrt(sum(v * v for v in q_dot)) > self.v_max:
+        if math.sqrt(sum(map(operator.mul, vf, vf))) > self.v_max:
             return self._stop("overspeed")
-        if max(abs(v) for v in q[2:]) > self.delta_bound:
+        if max(map(abs, qf[2:])) > self.delta_bound:
             return self._stop("deflection")
         if self.model is not None and self._near_indefinite(q):
             return self._stop("mass_matrix")

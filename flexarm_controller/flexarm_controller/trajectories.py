@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Callable, NamedTuple
 
 import numpy as np
-from flexarm_msgs_cfg.jit import njit
+from flexarm_msgs_cfg.jit import bind, njit
 
 from flexarm_msgs_cfg.params import ParameterError, Section
 from flexarm_msgs_cfg.scenario import TrajectorySpec, read_trajectory
@@ -85,6 +85,7 @@ class Trajectory:
         self.func = func
         self.description = description
         self.spec = TrajSpec(int(kind), self.P, self.tt, self.tab)
+        self._bound = None       # `eval_into`'s entry point of traj_eval (at its first call)
 
     @property
     def compiled(self) -> bool:
@@ -100,6 +101,19 @@ class Trajectory:
                 raise ValueError(f"trajectory function returned non-finite values at t={t}: {out}")
         else:
             traj_eval(self.spec, float(t), out)
+        return out
+
+    def eval_into(self, t: float, out: np.ndarray) -> np.ndarray:
+        """`__call__` into ``out``, a C-contiguous float64 array of 6 that the caller owns (a
+        controller's buffers): the same compiled code through its entry point for these types,
+        without numba's per-call dispatch, which types the spec field by field (jit.bind; 3 of
+        the 4 us of a call)."""
+        if self.func is not None:
+            return self(t, out)
+        ev = self._bound
+        if ev is None:
+            ev = self._bound = bind(traj_eval, self.spec, 0.0, out)
+        ev(self.spec, float(t), out)
         return out
 
     # ---- constructors ---------------------------------------------------------------------
