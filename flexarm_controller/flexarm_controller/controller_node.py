@@ -50,6 +50,10 @@ class ControllerNode(NodeShell):
         rq = contract.qos("reader")
         self.pubs = {k: self.publisher(k, contract.TOPICS[k].name)
                      for k in PUBLISHED[0 if s.feedback else 1:]}
+        # rmw's publish of serialized bytes itself: rclpy's Publisher.publish adds its handle's
+        # context manager and two isinstance checks, 3 of the 5 us of a call measured (the
+        # publishers live as long as the node; this thread is the only one that publishes)
+        self._raw = {k: pub.handle.publish_raw for k, pub in self.pubs.items()}
         self.sub_js = self.loop.subscribe("joint_states", contract.JOINT_STATES, rq,
                                           functools.partial(self._on_state, 0))
         self.sub_es = self.loop.subscribe("elastic_states", contract.ELASTIC_STATES, rq,
@@ -98,16 +102,19 @@ class ControllerNode(NodeShell):
     # ----------------------------------------------------------------------- answers out
     def _resend(self) -> None:
         self.resent += 1
-        for pub, data in self.cache:
-            pub.publish(data)
+        for publish, data in self.cache:
+            publish(data)
 
     def _publish(self, stamp: int, tau, q_d=None, q_dot_d=None, feedback=None) -> None:
         msgs = self.codec.encode(stamp, tau, q_d, q_dot_d,
                                  feedback if "feedback_command" in self.pubs else None)
+        raw, published = self._raw, self.published
+        cache = []
         for key, data in msgs:
-            self.pubs[key].publish(data)
-            self.published[key] += 1
-        self.cache = tuple((self.pubs[key], data) for key, data in msgs)
+            raw[key](data)
+            published[key] += 1
+            cache.append((raw[key], data))
+        self.cache = cache
         self.step.sent(stamp, tau)
         self.last_stamp = stamp
         self._command_rate.count += 1

@@ -252,9 +252,18 @@ class NodeLogger:
 
 def ros_now_ns(node):
     """``now() -> int``: the node's ROS clock in ns, without rclpy's `Time` object per call
-    (`Clock.now` builds one: ~10 % of the plant's tick at 1 kHz in a profile)."""
-    handle = node.get_clock().handle
-    return lambda: handle.get_now().nanoseconds
+    (`Clock.now` builds one: ~10 % of the plant's tick at 1 kHz in a profile). rcl's ROS time
+    is the system clock (CLOCK_REALTIME: `time.time_ns`) while no time source overrides it
+    (use_sim_time, /clock), so that is read directly then: 1.1 us instead of 2.5 for rcl's
+    time point object (the override is asked at every call: a parameter may switch it)."""
+    from rclpy.clock_type import ClockType
+    clock = node.get_clock()
+    handle = clock.handle
+    if clock.clock_type != ClockType.ROS_TIME:
+        return lambda: handle.get_now().nanoseconds
+    overridden = handle.get_ros_time_override_is_enabled
+    wall = time.time_ns
+    return lambda: handle.get_now().nanoseconds if overridden() else wall()
 
 
 # ---------------------------------------------------------------------------- activation
