@@ -45,18 +45,22 @@ class Histogram:
         if ns > self.max:
             self.max = ns
 
-    def percentile(self, q: float) -> float:
-        """In ms (bin centre); nan if empty."""
+    def _cumulative(self) -> np.ndarray:
+        return np.cumsum(np.array(self.counts, dtype=np.int64))
+
+    def percentile(self, q: float, cumulative=None) -> float:
+        """In ms (bin centre); nan if empty. ``cumulative``: `_cumulative` if already made."""
         if not self.n:
             return float("nan")
-        i = int(np.searchsorted(np.cumsum(np.array(self.counts, dtype=np.int64)),
-                                q / 100.0 * self.n))
+        cum = self._cumulative() if cumulative is None else cumulative
+        i = int(np.searchsorted(cum, q / 100.0 * self.n))
         return (min(i, self.BINS) + 0.5) * self.WIDTH * 1e-6
 
     def summary(self) -> dict:
         nan = float("nan")
-        return {"p50": self.percentile(50), "p90": self.percentile(90),
-                "p99": self.percentile(99), "max": self.max * 1e-6 if self.n else nan,
+        cum = self._cumulative() if self.n else None     # once for the three percentiles
+        return {"p50": self.percentile(50, cum), "p90": self.percentile(90, cum),
+                "p99": self.percentile(99, cum), "max": self.max * 1e-6 if self.n else nan,
                 "mean": self.total / self.n * 1e-6 if self.n else nan, "n": self.n}
 
 

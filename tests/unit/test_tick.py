@@ -363,3 +363,21 @@ def test_lockstep_loop_equals_the_offline_simulator(kind):
                              "dtheta1", "dtheta2", "ddelta11", "ddelta12", "ddelta21",
                              "ddelta22")]
     assert np.array_equal(np.array(xs), ref[:, cols])
+
+
+def test_histogram_percentiles_are_the_bins_of_the_durations():
+    """Bins of 10 us up to 1 s, an overflow bin, negatives counted as 0; percentiles at the bin
+    centre of the q-th duration (the same from summary and from percentile)."""
+    from flexarm_plant.tick import Histogram
+    h = Histogram()
+    assert np.isnan(h.percentile(50)) and np.isnan(h.summary()["max"])
+    for us in range(100):                     # 0, 10, ..., 990 us: one per bin
+        h.add(us * 10_000 + 3_000)
+    h.add(-5)                                 # a clock step backwards: 0
+    h.add(5 * 10 ** 9)                        # beyond 1 s: the overflow bin
+    assert h.n == 102 and h.max == 5 * 10 ** 9 and h.counts[0] == 2 and h.counts[-1] == 1
+    s = h.summary()
+    assert s["p50"] == h.percentile(50) == pytest.approx((49 + 0.5) * 0.01)
+    assert s["p99"] == pytest.approx((99 + 0.5) * 0.01)
+    assert h.percentile(100) == pytest.approx((Histogram.BINS + 0.5) * 0.01)
+    assert s["mean"] == pytest.approx(h.total / 102 * 1e-6) and s["n"] == 102
