@@ -107,8 +107,10 @@ def plant_tick_us(n: int = 5000, warm: int = 500) -> dict:
     tick sleeps), `advance` (one period of `Plant.step`), `sampled`, the two JointState encodes
     and every `markers.marker_every`-th tick the markers (1 kHz, marker_rate's default 30 Hz).
     The commands are `Controller.feedback`'s answers to the sampled states (encoded outside the
-    timed part: that is the controller's work). Per-tick times in us: median, p99 and mean
-    (the mean carries the markers amortized) over ``n`` ticks after ``warm``."""
+    timed part: that is the controller's work). Per-tick CPU time of the thread
+    (CLOCK_THREAD_CPUTIME_ID, as bench_controller: on a shared machine the time other processes
+    run in between is not counted) in us: median, p99 and mean (the mean carries the markers
+    amortized) over ``n`` ticks after ``warm``."""
     from flexarm_msgs_cfg import cdr, contract, markers
     from flexarm_msgs_cfg.feedback import FeedbackCommand
     from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES, N
@@ -128,7 +130,7 @@ def plant_tick_us(n: int = 5000, warm: int = 500) -> dict:
     model = sim.plant.model
     period = sim.dt_ns
     fake = {"mono": 10 ** 12, "msg": None}
-    clock = time.perf_counter_ns
+    clock = time.thread_time_ns      # CPU time: other processes' turns not counted
     times = []
     start = [0]
 
