@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from flexarm_msgs_cfg import cdr, contract
-    from flexarm_msgs_cfg.node_support import WaitLoop, diagnostic_array
+    from flexarm_msgs_cfg.node_support import WaitLoop, diagnostic_array, realtime_scheduling
     from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES
 
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -113,6 +113,10 @@ def main(argv=None) -> int:
     published = set()           # recent state stamps a command may answer
     cmd_codec = cdr.JointStateCodec(JOINT_NAMES, ("effort",))
     loop = WaitLoop(node)
+    # a driver's loop runs real time, as the nodes' (SCHED_FIFO 50 where permitted; else normal
+    # scheduling): at normal priority on a loaded machine a 1 kHz loop stalls past the
+    # checker's limits, which then judges the machine, not the driver
+    realtime_scheduling(50)
     mode = args.commands
     drv = None
     if mode:
@@ -168,7 +172,8 @@ def main(argv=None) -> int:
         if _stop:
             break
         late = time.monotonic_ns() - (mono0 + k * period)
-        if mode and late > 2_000_000:     # stalled (a loaded machine): rebase, as a driver does
+        if late > 2_000_000:     # stalled (a loaded machine): rebase, as a driver does (a
+            # backlog published with old stamps fails the checker's latency, not the driver)
             mono0 += late
             stamp0 += late
         stamp = stamp0 + k * period
