@@ -106,17 +106,16 @@ def _stats(ns: list, key: str) -> dict:
 
 def figures(n: int = 20000, scenario: str = "paper-3.2-sine") -> dict:
     """``controller_state_us_*`` / ``controller_answer_us_*``: controller at 500 Hz under 1 kHz
-    states (multi-rate, the soak's setting); ``controller_answer_single_us_*``: both at 1 kHz."""
+    states (multi-rate, the soak's setting); ``controller_single_us_*``: both at 1 kHz."""
     out = {}
     messages = state_messages(scenario, 1000.0, n + WARMUP)
-    for rate, suffix in ((500.0, ""), (1000.0, "_single")):
+    for rate, key in ((500.0, "controller_answer_us"), (1000.0, "controller_single_us")):
         step, codec = node_step(scenario, rate)
         idle, answered = run_states(step, codec, messages)
-        skip = WARMUP // (1000.0 / rate)
-        idle, answered = idle[int(skip):], answered[int(skip):]
-        if suffix == "":
-            out.update(_stats(idle, "controller_state_us"))
-        out.update(_stats(answered, f"controller_answer{suffix}_us"))
+        skip = int(WARMUP * rate / 1000.0)      # the warm-up's states of each kind
+        if rate < 1000.0:
+            out.update(_stats(idle[skip:], "controller_state_us"))
+        out.update(_stats(answered[skip:], key))
     return out
 
 
