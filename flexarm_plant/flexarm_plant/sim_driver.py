@@ -32,7 +32,6 @@ evaluated on that estimate x̂ (``x_driver``), as a real arm's driver must, neve
 from __future__ import annotations
 
 import collections
-
 import math
 import time
 from dataclasses import dataclass, fields
