@@ -61,14 +61,14 @@ def fresh(tmp_path_factory):
     return root
 
 
-def run(root: Path, cmd: str, *args: str) -> subprocess.CompletedProcess:
+def run(root: Path, cmd: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items()
            if k not in ("VIRTUAL_ENV", "PYTHONPATH", "AMENT_PREFIX_PATH", "CMAKE_PREFIX_PATH",
                         "NUMBA_CACHE_DIR", "FLEXARM_SETUP_QUIET")}
     env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep)
                                   if not p.startswith(str(REPO)))
     return subprocess.run([str(root / "scripts" / cmd), *args], cwd=root, env=env,
-                          capture_output=True, text=True, timeout=600)
+                          capture_output=True, text=True, timeout=timeout)
 
 
 def one_line(r: subprocess.CompletedProcess) -> str:
@@ -87,6 +87,23 @@ def test_bad_scenario_file_before_the_setup(fresh, tmp_path):
     for word in ("s.yaml:4", "scenario.controler", "unknown key", "did you mean `controller`?"):
         assert word in line, (word, line)
     setup_did_not_run(fresh)
+
+
+def test_bad_scenario_while_another_setup_runs(fresh, tmp_path):
+    """scripts/demo (or scripts/test) setting up in the same checkout holds the setup's lock for
+    minutes; a bad scenario given meanwhile is still refused at once, not after that wait."""
+    import fcntl
+    import hashlib
+    scen = tmp_path / "s.yaml"
+    scen.write_text(BAD_SCENARIO)
+    tag = hashlib.sha256(str(fresh).encode()).hexdigest()[:16]
+    lock = Path(os.environ.get("TMPDIR", "/tmp")) / f"flexarm-setup-{tag}.lock"
+    with open(lock, "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)          # as the other setup's `flock 9`
+        r = run(fresh, "simulate", "--scenario", str(scen), "--out", str(tmp_path / "out"),
+                timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "did you mean `controller`?" in one_line(r)
 
 
 @pytest.mark.parametrize("cmd, args, words", [
