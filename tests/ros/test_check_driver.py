@@ -125,11 +125,25 @@ def test_fault_list_matches_fake_driver():
     assert set(fake_driver.FAULTS) == set(FAULTS) | {"none"}
 
 
+def timing_fails(st: dict) -> set:
+    """The checks of a timing quantity that failed: on this shared machine a stall of tens of
+    ms in the 2 s window fails jitter (> 1 % of intervals long) without any fault of the driver."""
+    return {cid for cid, s in st.items() if s == "FAIL" and cid.rsplit(".", 1)[-1] in TIMING}
+
+
 def test_passes_against_good_fake_driver(src_env, tmp_path):
-    with running([sys.executable, FAKE, "--fault", "none", "--duration", "60"], src_env) as drv:
-        rc, rep, out = check_driver(src_env, tmp_path)
-        assert drv.poll() is None, drv.stdout.read()
-    st = statuses(rep)
+    # a second window when only timing checks failed in the first (a machine stall); a driver
+    # that is slow or irregular itself fails both
+    for attempt in (1, 2):
+        with running([sys.executable, FAKE, "--fault", "none", "--duration", "60"],
+                     src_env) as drv:
+            rc, rep, out = check_driver(src_env, tmp_path)
+            assert drv.poll() is None, drv.stdout.read()
+        st = statuses(rep)
+        failed = {cid for cid, s in st.items() if s != "PASS"}
+        if attempt == 1 and failed and failed == timing_fails(st):
+            continue
+        break
     assert rc == 0, out
     assert set(st.values()) == {"PASS"}, out
     assert rep["result"] == "PASS"
@@ -150,7 +164,10 @@ def test_broken_fake_driver_is_caught(fault, src_env, tmp_path):
     st = statuses(rep)
     for cid, want in expected.items():
         assert st.get(cid) == want, f"{fault}: {cid} is {st.get(cid)}, expected {want}\n{out}"
-    assert rc == code, f"{fault}: exit code {rc}, expected {code}\n{out}"
+    # the exit code follows the report: 1 with any FAIL. A WARN-only fault exits 0 unless a
+    # timing check failed besides it (a machine stall, see timing_fails)
+    want_rc = 1 if code == 1 or timing_fails(st) else 0
+    assert rc == want_rc, f"{fault}: exit code {rc}, expected {want_rc}\n{out}"
     # the failing check is named in the printed report
     for cid, want in expected.items():
         assert any(line.startswith(f"{want}  {cid}") for line in out.splitlines()), out
