@@ -84,3 +84,51 @@ def test_bad_options_are_one_line_errors(tmp_path, capsys):
         assert main(bad + ["--out", str(tmp_path)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("sweep: ")
+
+
+def test_a_task_that_fails_is_an_error_not_an_unstable_draw(tmp_path, capsys, monkeypatch):
+    """Workers that cannot read the scenario (here: removed after the sweep checked it, as on a
+    machine without the file) give no result: error rows without a verdict, left out of the
+    robustness share, exit 1 after writing everything; --resume runs them again."""
+    import shutil
+
+    from flexarm_msgs_cfg.params import SCENARIO_DIR
+    from flexarm_tools.sim import sweep
+    scen = tmp_path / "mine.yaml"
+    shutil.copy(SCENARIO_DIR / "paper-3.2-sine.yaml", scen)
+    hidden = tmp_path / "hidden.yaml"
+    real_cluster = sweep.local_cluster
+
+    def cluster_without_the_file(workers=None):
+        scen.rename(hidden)          # checked by the sweep already, gone for the workers
+        return real_cluster(workers)
+    monkeypatch.setattr(sweep, "local_cluster", cluster_without_the_file)
+    out = tmp_path / "out"
+    args = ["--scenario", str(scen), "--draws", "4", "--seed", "3", "--mismatch", "masses=±1%",
+            "--duration", "3", "--rate", "1000", "--discretization", "sampled",
+            "--workers", "2", "--no-progress", "--curves", "0", "--out", str(out)]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    rows = _rows(out / "sweep.csv")
+    assert sorted(int(r["id"]) for r in rows) == [0, 1, 2, 3]
+    for r in rows:
+        assert "mine.yaml" in r["error"] and "\n" not in r["error"]
+        assert r["diverged"] == "" and r["stopped"] == ""        # no verdict: not a run
+        assert r["mismatch_Mp"] != ""                            # which draw it was
+    summary = json.loads((out / "sweep.json").read_text())["robustness"]
+    assert summary["draws"] == 0 and summary["failed"] == 4
+    assert "stable in" not in summary["text"] and "4 tasks failed" in summary["text"]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("sweep: 4 of 4 tasks failed") and "mine.yaml" in last
+    # the file back: --resume runs the failed tasks again, one row per task, the share of the
+    # runs themselves
+    monkeypatch.setattr(sweep, "local_cluster", real_cluster)
+    hidden.rename(scen)
+    assert main(args + ["--resume"]) == 0
+    assert "4 tasks (4 to run)" in capsys.readouterr().err
+    rows = _rows(out / "sweep.csv")
+    assert sorted(int(r["id"]) for r in rows) == [0, 1, 2, 3]
+    assert all(r["error"] == "" and r["diverged"] in ("True", "False") for r in rows)
+    summary = json.loads((out / "sweep.json").read_text())["robustness"]
+    assert summary["failed"] == 0 and summary["draws"] == 4
+    assert summary["stable"] == sum(r["diverged"] == "False" for r in rows)

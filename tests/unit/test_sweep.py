@@ -113,3 +113,50 @@ def test_draws_of_the_latency_model():
             parse_latency_draw(bad)
     assert robustness([{"diverged": False}], [], lat)["text"] == (
         "stable in 100 % of 1 draws with delay_periods in [0, 20], late_fraction in [0, 0.3]")
+
+
+def test_failed_tasks_are_not_draws():
+    """A task with no result (its `error`) is neither stable nor unstable: counted apart."""
+    rows = ([{"diverged": False}] * 3 + [{"diverged": True}]
+            + [{"id": 9, "error": "task lost: KilledWorker: ..."}] * 2)
+    s = robustness(rows, [parse_mismatch("masses=±20%")])
+    assert (s["draws"], s["stable"], s["failed"]) == (4, 3, 2)
+    assert s["text"] == "stable in 75 % of 4 draws with ±20 % in masses; 2 tasks failed"
+    s = robustness(rows[-2:], [parse_mismatch("masses=±20%")])
+    assert s["draws"] == 0 and "stable in" not in s["text"] and "2 tasks failed" in s["text"]
+
+
+def test_an_exception_in_a_task_is_its_error_row():
+    from flexarm_tools.sim.sweep import execute
+
+    def task(spec):
+        if spec["id"] == 1:
+            raise OSError("scenario.yaml: permission denied\n(second line)")
+        return {"id": spec["id"], "diverged": True, "error": ""}
+    specs = make_specs("paper-3.2-constant", {}, [parse_param("eps=1e-6,1e-5")], 0, 0, [])
+    rows = []
+    execute(specs, rows.append, None, func=task)
+    assert rows[0] == {"id": 0, "diverged": True, "error": ""}     # a run that diverged: a result
+    assert rows[1] == {"id": 1, "draw": 0, "param_eps": 1e-5,
+                       "error": "OSError: scenario.yaml: permission denied (second line)"}
+
+
+def test_resume_drops_failed_rows_and_reads_the_earlier_layout(tmp_path):
+    """--resume runs the failed tasks again (their rows go, one row per id stays) and reads a
+    file of the earlier layout, whose `error` was why the run stopped (a result)."""
+    import csv
+
+    from flexarm_tools.sim.sweep import prepare_resume
+    keys = ["id", "draw", "diverged", "stop_reason", "error"]
+    f = tmp_path / "sweep.csv"
+    f.write_text("id,draw,diverged,error\n0,0,True,run stopped at t = 0 s\n1,0,False,\n")
+    assert prepare_resume(f, keys) == {0, 1}
+    with open(f, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows[0] == {"id": "0", "draw": "0", "diverged": "True",
+                       "stop_reason": "run stopped at t = 0 s", "error": ""}
+    with open(f, "a") as fh:
+        fh.write("2,0,,,task lost: KilledWorker\n3,0,False,,\n")
+    assert prepare_resume(f, keys) == {0, 1, 3}
+    assert [r["id"] for r in csv.DictReader(open(f, newline=""))] == ["0", "1", "3"]
+    assert not (tmp_path / "sweep.csv.tmp").exists()

@@ -12,7 +12,11 @@ sweep itself; ``--scheduler ADDRESS`` uses a running cluster (docs/analysis.md: 
 A worker that dies mid-task is replaced by the scheduler and its task re-run elsewhere.
 
 Results stream to DIR/sweep.csv as tasks finish (one flushed line each), so a killed sweep keeps
-what it had and ``--resume`` runs only the missing tasks. At the end: DIR/sweep.json (the spec,
+what it had and ``--resume`` runs only the missing tasks. A task that gives no result (lost with
+its workers, or an exception in it, e.g. a worker that cannot read the scenario) is a row with
+its one-line ``error`` and no verdict: it is left out of the maps and the robustness share,
+``--resume`` runs it again, and the sweep exits 1 after writing everything else. A run that
+diverged is a result (``diverged``, why it stopped in ``stop_reason``), not an error. At the end: DIR/sweep.json (the spec,
 every row, the robustness summary), DIR/decay.png/.svg (oscillation energy against time), for two
 swept axes the stability maps DIR/map_<figure>.png/.svg (decay rate, theta error RMS, diverged),
 and for draws DIR/robustness.png/.svg with the line "stable in 97 % of 200 draws with ...".
@@ -181,11 +185,41 @@ def make_specs(scenario: str, overrides: dict, grid: list, draws: int, seed: int
     return specs
 
 
-def _done_ids(path: Path) -> set:
-    if not path.exists():
+def failed(row: dict) -> bool:
+    """A task that gave no result (its ``error`` says why), as opposed to a run's verdict."""
+    return bool(row.get("error"))
+
+
+def prepare_resume(path: Path, keys: list) -> set:
+    """The ids --resume need not run again: the rows of ``path`` with a result. The rows of failed
+    tasks are dropped (they run again, one row per id stays), and a file of an earlier layout
+    (no ``stop_reason``: its ``error`` was why the run stopped) gets today's columns; the file is
+    rewritten only then, atomically (a kill leaves the old or the new one)."""
+    if not path.exists() or path.stat().st_size == 0:
         return set()
     with open(path, newline="") as fh:
-        return {int(r["id"]) for r in csv.DictReader(fh) if r.get("id", "").isdigit()}
+        reader = csv.DictReader(fh)
+        header = list(reader.fieldnames or [])
+        rows = list(reader)
+    if "id" not in header:
+        raise ValueError("no id column")
+    old_layout = "error" in header and "stop_reason" not in header
+    if old_layout:
+        for r in rows:
+            r["stop_reason"], r["error"] = r.get("error") or "", ""
+    kept = [r for r in rows if (r.get("id") or "").isdigit() and not failed(r)]
+    new_header = keys + [k for k in header if k not in keys]
+    if len(kept) != len(rows) or new_header != header:
+        tmp = path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(new_header)
+            for r in kept:
+                w.writerow([r.get(k) or "" for k in new_header])
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    return {int(r["id"]) for r in kept}
 
 
 def _flat(row: dict, keys: list) -> list:
@@ -225,7 +259,7 @@ def result_keys(specs: list) -> list:
             + [f"mismatch_{k}" for k in s["mismatch"]]
             + ["diverged", "model_invalid", "lambda_min_H0_controller", "stopped", "t_end", "theta_err_max_last_s",
                "theta_err_rms_last_half", "decay_rate_per_s", "half_life_s", "energy_5_10s",
-               "energy_last_5s", "peak_tau1", "peak_tau2", "wall_s", "error"])
+               "energy_last_5s", "peak_tau1", "peak_tau2", "wall_s", "stop_reason", "error"])
 
 
 class Progress:
@@ -307,19 +341,26 @@ def execute(specs: list, on_result, client=None, func=run_task) -> None:
         try:
             row = fut.result()
         except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker after repeated deaths
-            spec = spec_of[fut.key]
-            row = {"id": spec["id"], "diverged": True, "stopped": True,
-                   "error": f"task lost: {type(exc).__name__}: {exc}"}
+            row = error_row(spec_of[fut.key], f"task lost: {type(exc).__name__}: {exc}")
         on_result(row)
 
 
+def error_row(spec: dict, reason: str) -> dict:
+    """The row of a task that gave no result: which task (id, draw, its values) and why, on one
+    line; no verdict (it is not a run that diverged)."""
+    return {"id": spec["id"], "draw": spec.get("draw", 0),
+            **{f"param_{k}": v for k, v in spec.get("params", {}).items()},
+            **{f"mismatch_{k}": v for k, v in spec.get("mismatch", {}).items()},
+            **{f"latency_{k}": v for k, v in (spec.get("latency") or {}).items()},
+            "error": " ".join(str(reason).split()) or "failed"}
+
+
 def _guarded(func, spec: dict) -> dict:
-    """A task's failure becomes a row (the sweep goes on): a diverged run with the error."""
+    """A task's exception becomes its error row (the sweep goes on)."""
     try:
         return func(spec)
-    except Exception as exc:  # noqa: BLE001 - any failure of one combination is a result
-        return {"id": spec["id"], "diverged": True, "stopped": True,
-                "error": f"{type(exc).__name__}: {exc}"}
+    except Exception as exc:  # noqa: BLE001 - any failure of one task is reported, not raised
+        return error_row(spec, f"{type(exc).__name__}: {exc}")
 
 
 # ---------------------------------------------------------------------------- figures
@@ -328,7 +369,7 @@ def read_rows(path: Path) -> list[dict]:
         rows = list(csv.DictReader(fh))
     for r in rows:
         for k, v in r.items():
-            if k in ("error", "latency_command"):
+            if k in ("error", "stop_reason", "latency_command"):
                 continue
             if v in ("True", "False"):
                 r[k] = v == "True"
@@ -342,18 +383,26 @@ def read_rows(path: Path) -> list[dict]:
 
 
 def robustness(rows: list, mismatch: list, latency_draws: list = ()) -> dict:
+    """The share of the draws that stayed stable. Failed tasks (no result) are not draws: they
+    are counted apart (``failed``), so a sweep whose workers cannot run it does not read as an
+    unstable controller."""
+    n_failed = sum(1 for r in rows if failed(r))
+    rows = [r for r in rows if not failed(r)]
     n = len(rows)
     stable = sum(1 for r in rows if not r.get("diverged"))
     invalid = sum(1 for r in rows if r.get("model_invalid"))
     what = ", ".join([f"±{100 * p:g} % in {name}" for name, _n, p in mismatch]
                      + [f"{name} in [{lo:g}, {hi:g}]" for name, lo, hi in latency_draws]) \
         or "no mismatch"
-    text = f"stable in {100 * stable / n:.0f} % of {n} draws with {what}" if n else ""
+    text = f"stable in {100 * stable / n:.0f} % of {n} draws with {what}" if n else \
+        f"no draw finished with {what}"
     if invalid:
         text += (f" ({100 * invalid / n:.0f} % of the draws give the controller a model whose "
                  "H(q) is indefinite at the initial state)")
+    if n_failed:
+        text += f"; {n_failed} task{'s' if n_failed != 1 else ''} failed"
     return {"draws": n, "stable": stable, "stable_fraction": stable / n if n else float("nan"),
-            "model_invalid": invalid, "text": text}
+            "model_invalid": invalid, "failed": n_failed, "text": text}
 
 
 def draw_maps(rows: list, axes: list, out: Path, title: str) -> list[str]:
@@ -483,8 +532,8 @@ def main(argv=None) -> int:
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="a running Dask scheduler (tcp://host:8786); default: a LocalCluster")
     p.add_argument("--workers", type=int, help="LocalCluster workers (default: one per core)")
-    p.add_argument("--resume", action="store_true", help="run only the tasks missing in "
-                   "DIR/sweep.csv (the same sweep options are required)")
+    p.add_argument("--resume", action="store_true", help="run only the tasks missing or failed "
+                   "in DIR/sweep.csv (the same sweep options are required)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--curves", type=int, default=12,
                    help="grid points drawn in decay.png (their first draw; 0 = none)")
@@ -547,13 +596,14 @@ def main(argv=None) -> int:
                   f"({old.get('argv')}); use the same options or another --out", file=sys.stderr)
             return 2
     (out / SPEC).write_text(json.dumps(sweep_spec, indent=1))
+    keys = result_keys(specs)
     try:
-        done = _done_ids(results) if args.resume else set()
+        done = prepare_resume(results, keys) if args.resume else set()
     except (ValueError, csv.Error) as exc:    # UnicodeDecodeError is a ValueError
         print(f"sweep: --resume: {results}: not a sweep's results ({exc})", file=sys.stderr)
         return 2
     todo = [s for s in specs if s["id"] not in done]
-    sink = ResultSink(results, result_keys(specs), append=args.resume)
+    sink = ResultSink(results, keys, append=args.resume)
     bar = Progress(len(specs), len(specs) - len(todo), enabled=not args.no_progress)
     print(f"sweep: {len(specs)} tasks ({len(todo)} to run) of {base.name}, law "
           f"{base.controller.law} {base.controller.discretization} at "
@@ -597,6 +647,8 @@ def main(argv=None) -> int:
         if cluster is not None:
             cluster.close()
     rows = read_rows(results)
+    bad = [r for r in rows if failed(r)]
+    good = [r for r in rows if not failed(r)]
     swept = {n for n, _v in grid}
     fixed = ", ".join(f"{n}={_tick(v[0])}" for n, v in grid if len(v) == 1)
     title = (f"{base.name}: law {base.controller.law}, {base.controller.discretization}"
@@ -605,10 +657,10 @@ def main(argv=None) -> int:
     files = [RESULTS]
     summary = robustness(rows, mismatch, latency_draws) if args.draws else None
     axes = [(n, v) for n, v in grid if len(v) > 1]
-    if len(axes) == 2:
-        files += draw_maps(rows, axes, out, title)
+    if len(axes) == 2 and good:
+        files += draw_maps(good, axes, out, title)
     if summary:
-        files += draw_robustness(rows, summary, out, title)
+        files += draw_robustness(good, summary, out, title)
         print(f"sweep: {summary['text']}", file=sys.stderr)
     if args.curves:
         # curves of this session and of earlier ones (--resume), in task order
@@ -619,15 +671,30 @@ def main(argv=None) -> int:
         if saved:
             files += draw_decay(saved, out, title)
     for r in rows[:40]:
-        print(f"sweep: {curve_label(r)}: decay rate {r.get('decay_rate_per_s', float('nan')):.4g} 1/s, "
-              f"theta error RMS {r.get('theta_err_rms_last_half', float('nan')):.3g} rad"
+        if failed(r):
+            print(f"sweep: {curve_label(r)}: FAILED: {r['error']}", file=sys.stderr)
+            continue
+        print(f"sweep: {curve_label(r)}: decay rate {_num(r, 'decay_rate_per_s'):.4g} 1/s, "
+              f"theta error RMS {_num(r, 'theta_err_rms_last_half'):.3g} rad"
               f"{', DIVERGED' if r.get('diverged') else ''}", file=sys.stderr)
     (out / "sweep.json").write_text(json.dumps(
         {"scenario": base.name, "spec": sweep_spec, "robustness": summary,
-         "wall_s": time.monotonic() - t0, "rows": rows}, indent=1, default=str))
+         "failed": len(bad), "wall_s": time.monotonic() - t0, "rows": rows}, indent=1,
+        default=str))
     files.append("sweep.json")
     print(f"sweep: wrote {', '.join(files)} in {out}", file=sys.stderr)
+    if bad:
+        # after everything else is written: the rows that have results are kept and shown
+        print(f"sweep: {len(bad)} of {len(rows)} tasks failed (left out of the maps and the "
+              f"robustness share; --resume runs them again); the first, id {bad[0]['id']}: "
+              f"{bad[0]['error']}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _num(row: dict, key: str) -> float:
+    v = row.get(key)
+    return float(v) if isinstance(v, (int, float)) else float("nan")
 
 
 if __name__ == "__main__":

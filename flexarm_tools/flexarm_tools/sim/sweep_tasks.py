@@ -16,7 +16,8 @@ A task spec:
 
 Stability verdict (``diverged``): the run stopped (the plant's H(q) lost positive definiteness,
 a non-finite state, the controller's model failed) or the largest joint tracking error over the
-last second exceeds DIVERGED_THETA_ERR. The report's runs stay below 1e-2 rad after 1 s.
+last second exceeds DIVERGED_THETA_ERR. The report's runs stay below 1e-2 rad after 1 s. Why a run stopped
+is its ``stop_reason``; ``error`` is left to the sweep for a task that gave no result at all.
 """
 from __future__ import annotations
 
@@ -213,7 +214,7 @@ def run_task(spec: dict) -> dict:
     out.update(
         diverged=bool(stopped or not finite or theta_err_last_s > DIVERGED_THETA_ERR),
         model_invalid=bool(lam0 <= 0), lambda_min_H0_controller=lam0,
-        stopped=bool(stopped), error=res.error or "", t_end=t_end,
+        stopped=bool(stopped), stop_reason=res.error or "", t_end=t_end,
         theta_err_max_last_s=theta_err_last_s, theta_err_rms_last_half=theta_err_rms,
         decay_rate_per_s=sigma,
         half_life_s=math.log(2) / sigma if sigma > 0 else float("inf"),
