@@ -132,3 +132,24 @@ def test_a_task_that_fails_is_an_error_not_an_unstable_draw(tmp_path, capsys, mo
     summary = json.loads((out / "sweep.json").read_text())["robustness"]
     assert summary["failed"] == 0 and summary["draws"] == 4
     assert summary["stable"] == sum(r["diverged"] == "False" for r in rows)
+
+
+def test_draws_over_a_grid_give_one_robustness_line_per_point(tmp_path, capsys):
+    """docs/analysis.md §3: 'the share of random delays each command kind survives'. Two periods
+    of command delay at 1 kHz: plain effort diverges, the feedback command does not (§2)."""
+    rc = main(["--scenario", "paper-3.2-sine", "--param", "command=effort,feedback",
+               "--param", "delay_periods=2", "--draws", "2", "--latency", "late_fraction=0:0.05",
+               "--duration", "2", "--rate", "1000", "--discretization", "sampled",
+               "--workers", "2", "--no-progress", "--curves", "0", "--out", str(tmp_path)])
+    assert rc == 0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if "draws with" in ln]
+    assert lines == [
+        "sweep: command=effort: stable in 0 % of 2 draws with late_fraction in [0, 0.05]",
+        "sweep: command=feedback: stable in 100 % of 2 draws with late_fraction in [0, 0.05]",
+        "sweep: pooled over 2 grid points: stable in 50 % of 4 draws with late_fraction in "
+        "[0, 0.05]"]
+    summary = json.loads((tmp_path / "sweep.json").read_text())["robustness"]
+    assert [p["point"]["command"] for p in summary["points"]] == ["effort", "feedback"]
+    for ext in ("png", "svg"):
+        assert (tmp_path / f"robustness.{ext}").stat().st_size > 1000

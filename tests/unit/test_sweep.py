@@ -160,3 +160,32 @@ def test_resume_drops_failed_rows_and_reads_the_earlier_layout(tmp_path):
     assert prepare_resume(f, keys) == {0, 1, 3}
     assert [r["id"] for r in csv.DictReader(open(f, newline=""))] == ["0", "1", "3"]
     assert not (tmp_path / "sweep.csv.tmp").exists()
+
+
+def test_robustness_per_grid_point(tmp_path):
+    """With parameters swept together with draws, each grid point gets its own share (a share
+    pooled over the command kinds says nothing about either), in the grid's order, and the
+    figure one column of draws per point."""
+    from flexarm_tools.sim.sweep import draw_robustness, parse_latency_draw, robustness_by_point
+    grid = [parse_param("command=effort,feedback"), parse_param("delay_periods=2")]
+    lat = [parse_latency_draw("late_fraction=0:0.3")]
+    specs = make_specs("paper-3.2-sine", {}, grid, 4, 1, [], lat)
+    # effort: 1 of 4 draws stable; feedback: all 4, but one of its tasks failed
+    rows = [{"id": s["id"], "diverged": s["latency"]["command"] == "effort" and s["draw"] > 0,
+             "theta_err_max_last_s": 1e-3 if s["latency"]["command"] == "feedback" else np.inf}
+            for s in specs]
+    rows[7] = {"id": 7, "error": "task lost: KilledWorker"}
+    pts = robustness_by_point(rows, specs, grid, [], lat)
+    assert [p["point"] for p in pts] == [{"command": "effort", "delay_periods": 2.0},
+                                         {"command": "feedback", "delay_periods": 2.0}]
+    assert [(p["draws"], p["stable"], p["failed"]) for p in pts] == [(4, 1, 0), (3, 3, 1)]
+    assert pts[0]["text"] == ("command=effort: stable in 25 % of 4 draws with late_fraction in "
+                              "[0, 0.3]")
+    assert pts[1]["text"].startswith("command=feedback: stable in 100 % of 3 draws")
+    assert pts[1]["text"].endswith("; 1 task failed")
+    # a single grid point: the pooled line says it all
+    assert robustness_by_point(rows[:4], specs[:4], [parse_param("command=effort")], [], lat) == []
+    summary = dict(robustness(rows, [], lat), points=pts)
+    good = [r for r in rows if not r.get("error")]
+    assert draw_robustness(good, summary, tmp_path, "t") == ["robustness.png", "robustness.svg"]
+    assert (tmp_path / "robustness.png").stat().st_size > 1000

@@ -19,7 +19,9 @@ its one-line ``error`` and no verdict: it is left out of the maps and the robust
 diverged is a result (``diverged``, why it stopped in ``stop_reason``), not an error. At the end: DIR/sweep.json (the spec,
 every row, the robustness summary), DIR/decay.png/.svg (oscillation energy against time), for two
 swept axes the stability maps DIR/map_<figure>.png/.svg (decay rate, theta error RMS, diverged),
-and for draws DIR/robustness.png/.svg with the line "stable in 97 % of 200 draws with ...".
+and for draws DIR/robustness.png/.svg with the line "stable in 97 % of 200 draws with ...": with
+swept parameters one such line per grid point (and one distribution per point in the figure),
+then the pooled one.
 
 Per task (sim/sweep_tasks.py): decay rate sigma of the elastic oscillation energy (slope of ln E
 over 5 s windows from 5 s on) and its half-life, theta error RMS over the last half and its
@@ -405,6 +407,41 @@ def robustness(rows: list, mismatch: list, latency_draws: list = ()) -> dict:
             "model_invalid": invalid, "failed": n_failed, "text": text}
 
 
+def point_of(spec: dict, names: list) -> tuple:
+    """The grid point of a task: the values of the swept ``names`` (not the drawn ones)."""
+    lat = spec.get("latency") or {}
+    return tuple(spec["params"][n] if n in PARAMS else lat[n] for n in names)
+
+
+def robustness_by_point(rows: list, specs: list, grid: list, mismatch: list,
+                        latency_draws: list = ()) -> list[dict]:
+    """`robustness` of each grid point's draws (in the grid's order), each with its ``point``
+    (NAME -> value) and its text led by the values that vary, e.g. "command=effort: stable in
+    40 % of 200 draws with ..." (a share pooled over the points mixes, say, the two command
+    kinds). Empty for a single point."""
+    names = [n for n, _v in grid]
+    varying = [n for n, v in grid if len(v) > 1]
+    if not varying:
+        return []
+    point_of_id = {s["id"]: point_of(s, names) for s in specs}
+    by_point: dict = {}
+    for s in specs:
+        by_point.setdefault(point_of_id[s["id"]], [])
+    for r in rows:
+        pt = point_of_id.get(int(r["id"]))
+        if pt is not None:
+            by_point[pt].append(r)
+    out = []
+    for pt, sel in by_point.items():
+        s = robustness(sel, mismatch, latency_draws)
+        s["ids"] = sorted(int(r["id"]) for r in sel)
+        values = dict(zip(names, pt))
+        label = ", ".join(f"{n}={_tick(values[n])}" for n in varying)
+        s.update(point=values, label=label, text=f"{label}: {s['text']}")
+        out.append(s)
+    return out
+
+
 def draw_maps(rows: list, axes: list, out: Path, title: str) -> list[str]:
     """Heat maps over two swept axes (mean over draws): decay rate, theta error RMS, share of
     diverged runs. Returns the files written."""
@@ -466,10 +503,16 @@ def _tick(v) -> str:
 
 
 def draw_robustness(rows: list, summary: dict, out: Path, title: str) -> list[str]:
+    """The distribution of the largest theta error over the last second: one histogram of all
+    draws, or with several grid points (``summary["points"]``) one column of draws per point."""
+    if summary.get("points"):
+        return _draw_robustness_by_point(rows, summary, out, title)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    err = np.array([float(r.get("theta_err_max_last_s", np.inf)) for r in rows])
+    err = np.array([_num(r, "theta_err_max_last_s") if r.get("theta_err_max_last_s") != ""
+                    else np.inf for r in rows])
+    err = np.where(np.isnan(err), np.inf, err)
     fin = err[np.isfinite(err) & (err > 0)]
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     if len(fin):
@@ -479,6 +522,61 @@ def draw_robustness(rows: list, summary: dict, out: Path, title: str) -> list[st
     ax.set_ylabel("draws")
     ax.set_title(f"{title}\n{summary['text']}", fontsize=9)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, out, "robustness")
+
+
+def _draw_robustness_by_point(rows: list, summary: dict, out: Path, title: str) -> list[str]:
+    """One column per grid point: each draw's log10 largest theta error over the last second
+    (jittered sideways; red: the draw diverged, which a run that stopped early can do below the
+    threshold), runs with no finite error as crosses at the top, the point's stable share in its
+    label."""
+    import textwrap
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    points = summary["points"]
+    ids = {int(r["id"]): r for r in rows}
+    limit = math.log10(0.05)
+    cols, divs = [], []
+    for pt in points:
+        sel = [ids[i] for i in pt["ids"] if i in ids]
+        errs = [_num(r, "theta_err_max_last_s") for r in sel]
+        cols.append(np.array([e if e > 0 else np.nan for e in errs], float))
+        divs.append(np.array([bool(r.get("diverged")) for r in sel], bool))
+    fin = np.concatenate([c[np.isfinite(c)] for c in cols]) if cols else np.zeros(0)
+    top = max(float(np.log10(fin.max())) if len(fin) else limit, limit) + 0.5
+    rng = np.random.default_rng(0)       # the same jitter every time: figures comparable
+    fig, ax = plt.subplots(figsize=(max(6.4, 0.45 * len(points) + 2), 4.8))
+    labelled = set()
+
+    def once(text):
+        if text in labelled:
+            return None
+        labelled.add(text)
+        return text
+    for i, (pt, c, d) in enumerate(zip(points, cols, divs)):
+        ok = np.isfinite(c)
+        x = i + rng.uniform(-0.25, 0.25, len(c))
+        for sel, color, what in ((ok & ~d, "tab:blue", "a stable draw"),
+                                 (ok & d, "tab:red", "a diverged draw")):
+            if sel.any():
+                ax.scatter(x[sel], np.log10(c[sel]), s=9, color=color, alpha=0.6,
+                           label=once(what))
+        if (~ok).any():
+            ax.scatter(x[~ok], np.full((~ok).sum(), top), s=14, marker="x", color="tab:red",
+                       label=once("no finite error (stopped)"))
+    ax.axhline(limit, color="tab:red", ls="--", label="diverged above 0.05 rad")
+    ax.set_xticks(range(len(points)),
+                  [f"{pt['label']}: " + (f"{100 * pt['stable_fraction']:.0f} % stable"
+                                         if pt["draws"] else "no draw")
+                   for pt in points], rotation=30, ha="right", fontsize=7)
+    bottom = float(np.log10(fin.min())) if len(fin) else limit - 1
+    ax.set_ylim(min(bottom, limit) - 0.3, top + 0.3)
+    ax.set_ylabel("log10 largest theta error, last second [rad]")
+    ax.set_title(textwrap.fill(f"{title}; "
+                               f"{summary['text']}", 90), fontsize=8)
+    ax.legend(fontsize=7, loc="best", framealpha=0.8)
     fig.tight_layout()
     return _save(fig, out, "robustness")
 
@@ -656,11 +754,18 @@ def main(argv=None) -> int:
              + f", {base.duration:g} s" + (f", {fixed}" if fixed else ""))
     files = [RESULTS]
     summary = robustness(rows, mismatch, latency_draws) if args.draws else None
+    if summary:
+        summary["points"] = robustness_by_point(rows, specs, grid, mismatch, latency_draws)
+        if summary["points"]:
+            summary["text"] = (f"pooled over {len(summary['points'])} grid points: "
+                               + summary["text"])
     axes = [(n, v) for n, v in grid if len(v) > 1]
     if len(axes) == 2 and good:
         files += draw_maps(good, axes, out, title)
     if summary:
         files += draw_robustness(good, summary, out, title)
+        for pt in summary["points"]:
+            print(f"sweep: {pt['text']}", file=sys.stderr)
         print(f"sweep: {summary['text']}", file=sys.stderr)
     if args.curves:
         # curves of this session and of earlier ones (--resume), in task order
