@@ -14,10 +14,17 @@ rho < 1 the loop is locally stable there, rho >= 1 it diverges from there. The p
   delta_d = -K^-1 g_delta(theta_d), Gl. 3.43-3.44);
 - for any other trajectory, the quasi-static equilibria at POINTS_ALONG instants of theta_d(t).
 
-A command delay of d periods (the answer to sample k applied over period k + d) is part of the
-map: its state carries the d torques in flight. The limit moves with the configuration through
-lambda_min(H) (SPEC §7: the direct law at 10 kHz has rho = 0.99996 at the end equilibrium of
-theta_d = [-45 deg, 0] but 8.9 at [-45 deg, 45 deg]), which is why it is checked per run. When
+A command delay is part of the map: its state carries the torques in flight. The delay D counts
+ticks of the arm's driver, m ticks per controller sample (m = 1: one rate; the answer to sample k
+then acts over period k + D); the answer to sample k acts from tick k m + D on, as the driver
+applies a command from its first tick at or after its arrival (issue 8), so with m > 1 a period
+of the map can hold two torques. ``predict``: the controller answers the state its model
+predicts D ticks ahead under the torques in flight (`Controller.predict`, the delay compensation
+of scripts/simulate --predict and the node's predict_periods).
+
+The limit moves with the configuration through lambda_min(H) (SPEC §7: the direct law at
+10 kHz has rho = 0.99996 at the end equilibrium of theta_d = [-45 deg, 0] but 8.9 at
+[-45 deg, 45 deg]), which is why it is checked per run. When
 the run is unstable the check names the lowest control rate (of `CANDIDATE_RATES`) at which
 every point is stable, and whether the other discretization is stable at the chosen rate.
 """
@@ -48,10 +55,12 @@ class Verdict:
     rate_hz: float
     discretization: str
     law: str
-    delay_periods: int
+    delay_periods: int                         # D, in driver ticks
     points: list = field(default_factory=list)
     stable_rate_hz: float | None = None        # lowest candidate rate where all points < 1
     other_discretization_stable: bool | None = None
+    ticks_per_sample: int = 1                  # m: driver ticks per controller sample
+    predict: bool = False                      # the answers are for the predicted state
 
     @property
     def rho_max(self) -> float:
@@ -66,13 +75,21 @@ class Verdict:
 
     def message(self) -> str:
         w = self.worst()
-        head = (f"pre-flight: law {self.law} {self.discretization} at {self.rate_hz:g} Hz"
-                f"{f' with {self.delay_periods} period(s) of command delay' if self.delay_periods else ''}")
+        m, d = self.ticks_per_sample, self.delay_periods
+        head = f"pre-flight: law {self.law} {self.discretization} at {self.rate_hz:g} Hz"
+        if m > 1:
+            head += f" (driver at {m * self.rate_hz:g} Hz)"
+        if d:
+            head += f" with {d} {'driver ' if m > 1 else ''}period(s) of command delay"
+            if self.predict:
+                head += ", answering the state predicted over it"
         if self.stable:
             return f"{head}: stable (largest one-sample spectral radius {w.rho:.6g}, at {w.label})"
         advice = []
         if self.stable_rate_hz is not None:
-            advice.append(f"stable from {self.stable_rate_hz:g} Hz")
+            advice.append(f"stable from {self.stable_rate_hz:g} Hz" + (
+                f" (driver at {m * self.stable_rate_hz:g} Hz)" if m > 1 else "") + (
+                f" with the same {d} period(s) of delay" if d else ""))
         else:
             advice.append(f"no rate up to {CANDIDATE_RATES[-1]:g} Hz is stable")
         other = "sampled" if self.discretization == "direct" else "direct"
@@ -82,33 +99,62 @@ class Verdict:
                 f"the loop will diverge there; {' '.join(advice)}")
 
 
-def _delayed_map(step, ctrl, z_aug, t, n_delay):
-    """One sample of the loop (``step(x, tau, dt)`` the arm over one period) whose state also
-    carries the n_delay torques in flight: z = [q, q', delta_d, delta_d', torques]."""
+def in_flight(n_delay: int, m: int = 1) -> int:
+    """How many earlier answers can still be in flight at a sample: ceil(D / m)."""
+    return -(-int(n_delay) // int(m))
+
+
+def _held(n_delay: int, m: int, i: int) -> int:
+    """Which answer acts at tick i (0 <= i) of the period that starts at sample k: r for the
+    answer to sample k - r (it acts from tick (k - r) m + D on: r = ceil((D - i) / m), 0 when
+    the current answer already acts)."""
+    return -(-(n_delay - i) // m) if n_delay > i else 0
+
+
+def _delayed_map(step, ctrl, z_aug, t, n_delay, m=1, predict=False):
+    """One controller sample of the loop (``step(x, tau, dt)`` the arm over one driver tick,
+    m ticks a sample) whose state also carries the ceil(n_delay / m) earlier answers still in
+    flight, newest first: z = [q, q', delta_d, delta_d', torques]."""
     z = z_aug[:20]
+    n_fl = in_flight(n_delay, m)
+    flight = z_aug[20:].reshape(n_fl, 2)
     ctrl.reset(0.0, z[12:16], z[16:20])
-    tau, _, _, _ = ctrl.update(t, z[:6], z[6:12])
     if n_delay == 0:
+        tau, _, _, _ = ctrl.update(t, z[:6], z[6:12])
         return np.concatenate([step(z[:12], tau, ctrl.h), ctrl.delta_d, ctrl.delta_d_dot])
-    flight = z_aug[20:].reshape(n_delay, 2)
-    x = step(z[:12], flight[-1], ctrl.h)            # the oldest command acts now
+    dt = ctrl.h / m
+    if predict:      # the state when this answer acts, under the answers in flight
+        q, q_dot = z[:6], z[6:12]
+        for i in range(n_delay):
+            q, q_dot = ctrl.predict(q, q_dot, flight[_held(n_delay, m, i) - 1], dt)
+        tau, _, _, _ = ctrl.update(t + n_delay * dt, q, q_dot)
+    else:
+        tau, _, _, _ = ctrl.update(t, z[:6], z[6:12])
+    if m == 1:
+        x = step(z[:12], flight[-1], ctrl.h)            # the oldest command acts now
+    else:
+        x = z[:12]
+        for i in range(m):
+            r = _held(n_delay, m, i)
+            x = step(x, flight[r - 1] if r else tau, dt)
     flight = np.vstack([tau[None, :], flight[:-1]])
     return np.concatenate([x, ctrl.delta_d, ctrl.delta_d_dot, flight.ravel()])
 
 
-def spectral_radius_at(step, ctrl, z0, t: float = 0.0, n_delay: int = 0) -> float:
+def spectral_radius_at(step, ctrl, z0, t: float = 0.0, n_delay: int = 0, m: int = 1,
+                       predict: bool = False) -> float:
     """Spectral radius of the (delayed) one-sample map's Jacobian at z0 (20 values; the torques
     in flight are those that hold z0 where it is: the controller's answer to z0)."""
     z = np.asarray(z0, float)
     if n_delay:
         ctrl.reset(0.0, z[12:16], z[16:20])
         tau, _, _, _ = ctrl.update(t, z[:6], z[6:12])
-        z = np.concatenate([z, np.tile(tau, n_delay)])
+        z = np.concatenate([z, np.tile(tau, in_flight(n_delay, m))])
     cols = []
     for e in np.eye(len(z)):
         try:
-            a = _delayed_map(step, ctrl, z + FD_STEP * e, t, n_delay)
-            b = _delayed_map(step, ctrl, z - FD_STEP * e, t, n_delay)
+            a = _delayed_map(step, ctrl, z + FD_STEP * e, t, n_delay, m, predict)
+            b = _delayed_map(step, ctrl, z - FD_STEP * e, t, n_delay, m, predict)
         except Exception:  # noqa: BLE001 - the model fails next to z0: no stable loop there
             return float("inf")
         cols.append((a - b) / (2 * FD_STEP))
@@ -159,32 +205,41 @@ def model_arm(scenario, controller_model=None):
     return step, ctrl
 
 
-def _radii(scenario, delay_periods: int, arm) -> list[Point]:
+def _radii(scenario, delay_periods: int, arm, m: int = 1, predict: bool = False) -> list[Point]:
     step, ctrl = arm(scenario)
     pts = check_points(scenario, ctrl.model, ctrl.trajectory)
-    return [Point(label, spectral_radius_at(step, ctrl, z, t, delay_periods))
+    return [Point(label, spectral_radius_at(step, ctrl, z, t, delay_periods, m, predict))
             for label, t, z in pts]
 
 
-def check(scenario, delay_periods: int = 0, advise: bool = True, arm=model_arm) -> Verdict:
-    """The pre-flight verdict of ``scenario`` (law, discretization and rate as configured);
-    ``arm(scenario) -> (step, controller)`` gives the arm the loop is closed over (default:
-    the controller's own model; scripts/simulate passes the simulated plant)."""
+def check(scenario, delay_periods: int = 0, advise: bool = True, arm=model_arm,
+          ticks_per_sample: int = 1, predict: bool = False) -> Verdict:
+    """The pre-flight verdict of ``scenario`` (law, discretization and rate as configured: the
+    rate is the controller's); ``arm(scenario) -> (step, controller)`` gives the arm the loop is
+    closed over (default: the controller's own model; scripts/simulate passes the simulated
+    plant). ``delay_periods``: the command delay D in driver ticks, ``ticks_per_sample`` m of
+    them per controller sample, ``predict``: answers for the predicted state (module
+    docstring). The advice keeps m and D (in periods, not seconds)."""
     c = scenario.controller
-    v = Verdict(c.rate_hz, c.discretization, c.law, int(delay_periods),
-                _radii(scenario, delay_periods, arm))
+    d, m = int(delay_periods), int(ticks_per_sample)
+    if d < 0 or m < 1 or (predict and not d):
+        raise ValueError(f"delay_periods {delay_periods!r}, ticks_per_sample "
+                         f"{ticks_per_sample!r}, predict {predict!r}: need D >= 0, m >= 1, "
+                         "a delay to predict over")
+    v = Verdict(c.rate_hz, c.discretization, c.law, d, _radii(scenario, d, arm, m, predict),
+                ticks_per_sample=m, predict=bool(predict))
     if advise and not v.stable:
         for rate in CANDIDATE_RATES:
             if rate <= c.rate_hz and c.discretization == "direct":
                 continue               # the direct form only gets better at higher rates
             s = scenario.with_overrides(rate_hz=rate)
-            if max(p.rho for p in _radii(s, delay_periods, arm)) < 1.0:
+            if max(p.rho for p in _radii(s, d, arm, m, predict)) < 1.0:
                 v.stable_rate_hz = rate
                 break
         other = "sampled" if c.discretization == "direct" else "direct"
         s = replace(scenario, controller=replace(c, discretization=other))
         v.other_discretization_stable = max(
-            p.rho for p in _radii(s, delay_periods, arm)) < 1.0
+            p.rho for p in _radii(s, d, arm, m, predict)) < 1.0
     return v
 
 

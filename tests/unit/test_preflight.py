@@ -34,8 +34,13 @@ def test_direct_law_at_1kHz_diverges_and_the_advice_is_checked():
     assert not v.stable and v.points[0].rho == pytest.approx(11.7, rel=1e-2)
     assert v.stable_rate_hz is not None and 7300 < v.stable_rate_hz <= 10000
     assert v.other_discretization_stable
-    # the advice is itself a stable configuration, and the rate below it is not
+    # the advice is itself a stable configuration, and the rate below it is not: neither the
+    # candidate below it nor a rate 10 % lower (with a whole number of ns per sample)
     assert preflight.check(_constant((-45, 0), v.stable_rate_hz), advise=False).stable
+    below = max(r for r in preflight.CANDIDATE_RATES if r < v.stable_rate_hz)
+    lower = 1e9 / math.ceil(1e9 / (0.9 * v.stable_rate_hz))
+    for rate in (below, lower):
+        assert not preflight.check(_constant((-45, 0), rate), advise=False).stable, rate
     assert "UNSTABLE" in v.message() and f"{v.stable_rate_hz:g} Hz" in v.message()
 
 
@@ -70,3 +75,73 @@ def test_a_multi_rate_run_is_judged_at_the_controllers_rate(capsys):
     assert preflight.run_check(s, args, "run", controller_rate_hz=1000.0) == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert line.startswith("run: ERROR:") and "1000 Hz" in line
+
+
+def _through_the_path(scenario, path, duration):
+    """The command-path run (the driver's own code, the nonlinear arm) of ``path``."""
+    from flexarm_tools.sim.command_path import run_command_path
+    return run_command_path(scenario.with_overrides(duration=duration), path)
+
+
+def test_a_delay_of_a_fraction_of_a_controller_sample_is_judged_as_the_run_goes():
+    """4 kHz driver, 1 kHz controller (m = 4, its plain effort held over its own period): a
+    delay of 4 driver ticks is one controller period, which the 1 kHz sampled law takes; 5
+    ticks (1.25 periods: the map's period then holds two torques) it does not, and the run
+    through the command path runs away where the check says so."""
+    from flexarm_tools.sim.command_path import CommandPath
+    from flexarm_tools.sim.latency import LatencyModel
+    s = load_scenario("paper-3.2-sine").with_overrides(rate_hz=4000.0, discretization="sampled")
+    for ticks, stable in ((4, True), (5, False)):
+        path = CommandPath(latency=LatencyModel(ticks), controller_rate_hz=1000.0)
+        kw = preflight.path_model(s, path)
+        assert kw["delay_periods"] == ticks and kw["controller_rate_hz"] == 1000.0
+        v = preflight.check(s.with_overrides(rate_hz=1000.0), ticks, advise=False,
+                            ticks_per_sample=4)
+        assert v.stable == stable, (ticks, v.rho_max)
+        assert _through_the_path(s, path, 1.0).ran_away == (not stable), ticks
+
+
+def test_answers_for_the_predicted_state_take_the_delay_the_plain_law_does_not():
+    """Controller.predict over the torques in flight (scripts/simulate --predict): two periods
+    of delay at 1 kHz sampled are stable with it (without: unstable, the test above), and the
+    run through the command path holds its track."""
+    from flexarm_tools.sim.command_path import CommandPath, theta_error_last
+    from flexarm_tools.sim.latency import LatencyModel
+    s = load_scenario("paper-3.2-sine").with_overrides(rate_hz=1000.0, discretization="sampled")
+    assert preflight.check(s, 2, advise=False, predict=True).stable
+    assert not preflight.check(s, 2, advise=False).stable
+    res = _through_the_path(s, CommandPath(latency=LatencyModel(2), predict=True), 2.0)
+    assert not res.ran_away and theta_error_last(res.log) < 1e-2
+
+
+@pytest.mark.parametrize("delay,jitter,late,ticks", [
+    (2.0, 0.0, 0.0, 2), (1.5, 0.0, 0.0, 2), (1.0, 0.5, 0.0, 2), (0.0, 0.3, 0.0, 1),
+    (1.0, 0.0, 0.3, 1)])
+def test_the_delay_judged_is_the_shortest_every_answer_has(delay, jitter, late, ticks):
+    """A command acts from the first driver tick at or after its arrival (latency.py): a fixed
+    delay d is ceil(d) ticks, a positive jitter draw makes it the tick after d; the line says
+    what the map leaves out."""
+    from flexarm_tools.sim.command_path import CommandPath
+    from flexarm_tools.sim.latency import LatencyModel
+    s = load_scenario("paper-3.2-sine")
+    kw = preflight.path_model(s, CommandPath(latency=LatencyModel(delay, jitter, late)))
+    assert kw["delay_periods"] == ticks
+    assert ("not modelled" in kw["note"]) == bool(jitter or late)
+
+
+def test_with_the_feedback_command_the_line_says_what_was_judged(capsys):
+    """The driver evaluates the feedback command at every tick on its own state: judged as the
+    undelayed loop at the driver's rate (the analysis: no delay up to 50 periods diverged), and
+    the line names what it did not model (as the controller node's FEEDBACK_CAVEAT)."""
+    from types import SimpleNamespace
+    from flexarm_tools.sim.command_path import CommandPath
+    from flexarm_tools.sim.latency import LatencyModel
+    s = load_scenario("paper-3.2-sine").with_overrides(rate_hz=1000.0, discretization="sampled")
+    kw = preflight.path_model(s, CommandPath(command="feedback", latency=LatencyModel(2),
+                                             controller_rate_hz=500.0))
+    assert kw.get("delay_periods", 0) == 0 and kw.get("controller_rate_hz") is None
+    args = SimpleNamespace(strict=True, quiet=False, no_preflight=False)
+    assert preflight.run_check(s, args, "simulate", **kw) is None
+    line = capsys.readouterr().err.strip()
+    assert "stable" in line and "1000 Hz" in line and "feedback command" in line
+    assert "the delay (2 periods)" in line and "500 Hz" in line and "not modelled" in line

@@ -184,10 +184,9 @@ def main(argv=None) -> int:
         print(f"simulate: {exc}", file=sys.stderr)
         return 2
     checkpoint()                               # first use: the input is checked (precheck.py)
-    # plain effort held over a slower controller's period: its law at its own rate; with the
-    # feedback command the driver closes the loop at every tick, which this map does not model
-    refused = preflight.run_check(scen, args, "simulate", controller_rate_hz=(
-        path.controller_rate_hz if path.command != "feedback" else None))
+    # plain effort: its law at the controller's rate with the torques in flight of the delay;
+    # the feedback command: the driver's loop at every tick, as the line says (path_model)
+    refused = preflight.run_check(scen, args, "simulate", **preflight.path_model(scen, path))
     if refused:
         return refused
     c = scen.controller
