@@ -786,7 +786,16 @@ def main(argv=None) -> int:
     from ..precheck import checkpoint
     checkpoint()                     # first use: the input is checked (precheck.py)
     from ..sim import preflight
-    refused = preflight.run_check(scen, args, "run")
+    note = ""
+    if args.mode == "realtime":
+        # the plant takes both kinds and the controller node publishes the feedback command
+        # (contract: accept, feedback_command): the driver's loop at every tick is judged
+        crate = controller_rate_for(args.mode, scen.controller.rate_hz, args.controller_rate,
+                                    scen.controller.discretization)
+        note = preflight.driver_feedback_note(
+            ["the real-time delay"] + ([f"the controller's {crate:g} Hz"]
+                                       if crate != scen.controller.rate_hz else []))
+    refused = preflight.run_check(scen, args, "run", note=note)
     if refused:
         return refused
     try:
