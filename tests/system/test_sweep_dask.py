@@ -87,3 +87,30 @@ def test_sweep_through_scheduler_survives_a_killed_worker(tmp_path):
                 p.kill()
             p.wait(10)
         logs.close()
+
+
+def test_a_scheduler_without_workers_is_a_one_line_error(tmp_path):
+    """--scheduler on a cluster no worker has joined: the tasks would wait for ever; the sweep
+    waits --worker-timeout for a first worker, then one line naming the address, exit 2."""
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    with open(tmp_path / "scheduler.log", "w") as log:
+        sched = subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port",
+                                  str(port), "--no-dashboard"], stdout=log, stderr=log)
+    try:
+        _wait_listening(port)
+        t0 = time.monotonic()
+        res = subprocess.run(
+            [sys.executable, "-m", "flexarm_tools.sim.sweep", "--scheduler", addr,
+             "--worker-timeout", "3", "--param", "eps=1e-6,1e-5", "--duration", "1",
+             "--no-progress", "--out", str(tmp_path / "sweep")],
+            capture_output=True, text=True, timeout=120)
+        took = time.monotonic() - t0
+    finally:
+        sched.kill()
+        sched.wait(10)
+    assert res.returncode == 2, res.stderr
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"sweep: --scheduler {addr}: no worker joined within 3 s"), res.stderr
+    assert "Traceback" not in res.stderr
+    assert took < 60, took           # the 3 s wait and the start-up, not Dask's default waits

@@ -189,3 +189,15 @@ def test_robustness_per_grid_point(tmp_path):
     good = [r for r in rows if not r.get("error")]
     assert draw_robustness(good, summary, tmp_path, "t") == ["robustness.png", "robustness.svg"]
     assert (tmp_path / "robustness.png").stat().st_size > 1000
+
+
+def test_local_cluster_workers_follow_the_cpu_affinity(monkeypatch):
+    """One worker per core this process may run on, not per core of the machine."""
+    import os
+
+    from flexarm_tools.sim import sweep
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3}, raising=False)
+    assert sweep.default_workers() == 1
+    monkeypatch.delattr(os, "sched_getaffinity")
+    assert sweep.default_workers() == 64

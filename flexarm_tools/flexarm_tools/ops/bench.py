@@ -181,7 +181,7 @@ def sweep_figures(quick: bool = False) -> dict:
     same tasks (paper-3.2-constant, law 3.2 sampled at 1 kHz, 10 s, eps varied)."""
     from dask.distributed import Client
 
-    from ..sim.sweep import execute, local_cluster, make_specs, parse_param
+    from ..sim.sweep import default_workers, execute, local_cluster, make_specs, parse_param
     from ..sim.sweep_tasks import warm_up
     n = 8 if quick else 24
     specs = make_specs("paper-3.2-constant",
@@ -199,7 +199,7 @@ def sweep_figures(quick: bool = False) -> dict:
     warm_up()
     plain = timed(None)
     out["sweep_tasks_per_s_plain"] = n / plain
-    for key, workers in (("1worker", 1), ("allcores", os.cpu_count() or 1)):
+    for key, workers in (("1worker", 1), ("allcores", default_workers())):
         with local_cluster(workers) as cluster, Client(cluster) as client:
             client.run(warm_up)
             wall = timed(client)

@@ -302,6 +302,15 @@ def _fmt_s(s: float) -> str:
 
 
 # ---------------------------------------------------------------------------- execution
+def default_workers() -> int:
+    """One worker per core this process may run on (its CPU affinity: a container or a
+    ``taskset`` of 2 cores on a 64-core machine gets 2 workers, not 64 fighting for them)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):     # no sched_getaffinity (macOS, Windows)
+        return os.cpu_count() or 1
+
+
 def local_cluster(workers: int | None = None):
     """A LocalCluster on loopback: one single-threaded worker process per core, no dashboard
     (the scheduler's and workers' small HTTP servers bind 127.0.0.1 too, port 8787 or, when a
@@ -311,7 +320,7 @@ def local_cluster(workers: int | None = None):
     warnings.filterwarnings("ignore", message="Port 8787 is already in use")
 
     from dask.distributed import LocalCluster
-    return LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+    return LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1,
                         processes=True, host="127.0.0.1", dashboard_address=None,
                         silence_logs=logging.ERROR)
 
@@ -629,7 +638,11 @@ def main(argv=None) -> int:
     p.add_argument("--law", choices=("3.1", "3.2"))
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="a running Dask scheduler (tcp://host:8786); default: a LocalCluster")
-    p.add_argument("--workers", type=int, help="LocalCluster workers (default: one per core)")
+    p.add_argument("--worker-timeout", type=float, default=60.0, metavar="S",
+                   help="with --scheduler: how long to wait for a first worker to join "
+                        "(default 60 s), then exit 2")
+    p.add_argument("--workers", type=int, help="LocalCluster workers (default: one per core "
+                   "this process may use)")
     p.add_argument("--resume", action="store_true", help="run only the tasks missing or failed "
                    "in DIR/sweep.csv (the same sweep options are required)")
     p.add_argument("--no-progress", action="store_true")
@@ -650,6 +663,8 @@ def main(argv=None) -> int:
             raise ParameterError("--latency: a latency entry is both swept (--param) and drawn")
         if args.curves is not None and args.curves < 0:
             raise ParameterError(f"--curves: must be >= 0, got {args.curves}")
+        if not (math.isfinite(args.worker_timeout) and args.worker_timeout > 0):
+            raise ParameterError(f"--worker-timeout: must be > 0 s, got {args.worker_timeout:g}")
         if args.workers is not None and args.workers < 1:
             raise ParameterError(f"--workers: must be >= 1, got {args.workers}")
         if len({g[0] for g in grid}) != len(grid):
@@ -679,7 +694,7 @@ def main(argv=None) -> int:
         return 2
     sweep_spec = {"argv": {k: v for k, v in vars(args).items()
                            if k not in ("resume", "no_progress", "scheduler", "workers",
-                                        "out", "curves")},
+                                        "worker_timeout", "out", "curves")},
                   "tasks": len(specs)}
     results = out / RESULTS
     if args.resume and (out / SPEC).exists():
@@ -717,6 +732,14 @@ def main(argv=None) -> int:
             if args.scheduler:
                 _probe_scheduler(args.scheduler)
                 client = Client(args.scheduler, timeout="30s")
+                try:
+                    # a scheduler without workers keeps the tasks pending for ever
+                    client.wait_for_workers(1, timeout=args.worker_timeout)
+                except TimeoutError:
+                    print(f"sweep: --scheduler {args.scheduler}: no worker joined within "
+                          f"{args.worker_timeout:g} s (start one: dask worker "
+                          f"{args.scheduler} --nthreads 1)", file=sys.stderr)
+                    return 2
             else:
                 cluster = local_cluster(args.workers)
                 client = Client(cluster)
