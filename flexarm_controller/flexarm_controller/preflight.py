@@ -89,7 +89,8 @@ class Verdict:
         if self.stable_rate_hz is not None:
             advice.append(f"stable from {self.stable_rate_hz:g} Hz" + (
                 f" (driver at {m * self.stable_rate_hz:g} Hz)" if m > 1 else "") + (
-                f" with the same {d} period(s) of delay" if d else ""))
+                f" with the same {d} {'driver ' if m > 1 else ''}period(s) of delay" if d
+                else ""))
         else:
             advice.append(f"no rate up to {CANDIDATE_RATES[-1]:g} Hz is stable")
         other = "sampled" if self.discretization == "direct" else "direct"

@@ -98,6 +98,8 @@ def test_a_delay_of_a_fraction_of_a_controller_sample_is_judged_as_the_run_goes(
         v = preflight.check(s.with_overrides(rate_hz=1000.0), ticks, advise=False,
                             ticks_per_sample=4)
         assert v.stable == stable, (ticks, v.rho_max)
+        assert f"(driver at 4000 Hz) with {ticks} driver period(s) of command delay" in (
+            v.message())
         assert _through_the_path(s, path, 1.0).ran_away == (not stable), ticks
 
 
