@@ -1,5 +1,8 @@
 """scripts/sweep on a running Dask cluster (scheduler and two workers started here, on loopback):
-a worker killed mid-way loses no result, the scheduler re-runs its task on the other one."""
+a worker killed mid-way loses no result, the scheduler re-runs its task on the other one.
+
+The `dask` command comes with the project's venv (dask and distributed are pinned in
+requirements.txt): a missing one is a broken setup, a failure, not a reason to skip."""
 from __future__ import annotations
 
 import csv
@@ -15,7 +18,17 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 DASK = Path(sys.executable).with_name("dask")
-pytestmark = pytest.mark.skipif(not DASK.exists(), reason="dask CLI not installed")
+
+
+@pytest.fixture(autouse=True)
+def _dask_cli():
+    pinned = any(line.split("==")[0].strip() == "distributed"
+                 for line in (REPO / "requirements.txt").read_text().splitlines())
+    if not DASK.exists():
+        if pinned:
+            pytest.fail(f"{DASK} missing although requirements.txt pins distributed: run "
+                        "scripts/setup (the venv is incomplete)")
+        pytest.skip("dask CLI not installed (and not pinned)")
 
 
 def _free_port() -> int:
@@ -45,6 +58,10 @@ def _ids(path: Path) -> list[int]:
 
 
 def test_sweep_through_scheduler_survives_a_killed_worker(tmp_path):
+    """Both workers registered before the sweep starts; the one killed has a task in flight and
+    results are still missing at the kill (else the test proves nothing); every result arrives
+    exactly once, none with an error."""
+    from dask.distributed import Client
     port = _free_port()
     addr = f"tcp://127.0.0.1:{port}"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -57,6 +74,12 @@ def test_sweep_through_scheduler_survives_a_killed_worker(tmp_path):
             procs.append(subprocess.Popen(
                 [str(DASK), "worker", addr, "--host", "127.0.0.1", "--nthreads", "1",
                  "--no-nanny", "--no-dashboard"], stdout=logs, stderr=logs, env=env))
+        # both workers in before the sweep: else it may run on one and the kill hit an idle
+        # process (or none at all)
+        watcher = Client(addr, timeout="60s")
+        procs.insert(0, watcher)
+        watcher.wait_for_workers(2, timeout=120)
+        pid_of = watcher.run(os.getpid)             # worker address -> its process
         out = tmp_path / "sweep"
         n = 10
         sweep = subprocess.Popen(
@@ -71,9 +94,15 @@ def test_sweep_through_scheduler_survives_a_killed_worker(tmp_path):
                 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert sweep.poll() is None, "the sweep ended before a worker could be killed"
-        victim = procs[1]
+        # the victim: a worker with a task of this sweep in flight
+        busy = [a for a, keys in watcher.processing().items()
+                if any("flexarm-sweep-" in str(k) for k in keys)]
+        assert busy, "no worker had a task in flight"
+        victim = next(p for p in procs[2:4] if p.pid == pid_of[busy[0]])
         victim.send_signal(signal.SIGKILL)
         victim.wait(10)
+        at_kill = len(_ids(out / "sweep.csv"))     # read after the kill: an upper bound
+        assert 0 < at_kill < n, f"{at_kill} of {n} results in at the kill: not mid-sweep"
         text, _ = sweep.communicate(timeout=300)
         assert sweep.returncode == 0, text
         ids = _ids(out / "sweep.csv")
@@ -83,6 +112,9 @@ def test_sweep_through_scheduler_survives_a_killed_worker(tmp_path):
         assert all(r["error"] == "" and r["diverged"] == "False" for r in rows), rows
     finally:
         for p in procs:
+            if isinstance(p, Client):
+                p.close()
+                continue
             if p.poll() is None:
                 p.kill()
             p.wait(10)
