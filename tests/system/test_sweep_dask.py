@@ -81,11 +81,13 @@ def test_sweep_through_scheduler_survives_a_killed_worker(tmp_path):
         watcher.wait_for_workers(2, timeout=120)
         pid_of = watcher.run(os.getpid)             # worker address -> its process
         out = tmp_path / "sweep"
+        # 120 s runs: about 2 s of CPU each, so that most tasks are still to run when the first
+        # two are in (20 s runs took 0.3 s: the sweep was over before a kill could land)
         n = 10
         sweep = subprocess.Popen(
             [sys.executable, "-m", "flexarm_tools.sim.sweep", "--scheduler", addr,
              "--scenario", "paper-3.2-constant", "--param", f"eps=1e-6:1e-4:{n}:log",
-             "--duration", "20", "--rate", "1000", "--discretization", "sampled",
+             "--duration", "120", "--rate", "1000", "--discretization", "sampled",
              "--curves", "0", "--no-progress", "--out", str(out)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         procs.append(sweep)
@@ -94,6 +96,17 @@ def test_sweep_through_scheduler_survives_a_killed_worker(tmp_path):
                 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert sweep.poll() is None, "the sweep ended before a worker could be killed"
+        # a result the sweep has written is released: no worker keeps it (else the kill would
+        # make the scheduler run that task again, a whole run for nothing)
+        deadline = time.monotonic() + 5            # milliseconds when released
+
+        def held() -> list:
+            written = {f"flexarm-sweep-{i}-{sweep.pid}" for i in _ids(out / "sweep.csv")}
+            return [k for keys in watcher.has_what().values() for k in keys
+                    if str(k) in written]
+        while held() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert sweep.poll() is None and not held(), held()
         # the victim: a worker with a task of this sweep in flight
         busy = [a for a, keys in watcher.processing().items()
                 if any("flexarm-sweep-" in str(k) for k in keys)]

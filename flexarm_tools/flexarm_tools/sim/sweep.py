@@ -353,6 +353,9 @@ def execute(specs: list, on_result, client=None, func=run_task) -> None:
             row = fut.result()
         except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker after repeated deaths
             row = error_row(spec_of[fut.key], f"task lost: {type(exc).__name__}: {exc}")
+        # the result is taken: the cluster need not keep it, nor run the task again when the
+        # worker holding it dies (Dask recomputes a lost result that a client still holds)
+        fut.release()
         on_result(row)
 
 
