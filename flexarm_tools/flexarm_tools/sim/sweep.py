@@ -37,6 +37,7 @@ import json
 import math
 import os
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -532,7 +533,9 @@ def draw_robustness(rows: list, summary: dict, out: Path, title: str) -> list[st
     ax.axvline(math.log10(0.05), color="tab:red", ls="--", label="diverged above 0.05 rad")
     ax.set_xlabel("log10 largest theta error over the last second [rad]")
     ax.set_ylabel("draws")
-    ax.set_title(f"{title}\n{summary['text']}", fontsize=9)
+    # wrapped: the summary line of a mismatch sweep is wider than the figure (it was cut off)
+    ax.set_title("\n".join(textwrap.wrap(title, 80) + textwrap.wrap(summary["text"], 80)),
+                 fontsize=8)
     ax.legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, out, "robustness")
@@ -543,7 +546,6 @@ def _draw_robustness_by_point(rows: list, summary: dict, out: Path, title: str) 
     (jittered sideways; red: the draw diverged, which a run that stopped early can do below the
     threshold), runs with no finite error as crosses at the top, the point's stable share in its
     label."""
-    import textwrap
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
