@@ -57,6 +57,15 @@ def test_simulate_strict_refuses_the_direct_law_at_1kHz_naming_a_stable_rate(tmp
     assert not (tmp_path / "run.csv").exists()
 
 
+def test_simulate_strict_judges_predict_without_a_delay(tmp_path):
+    """--predict with --delay-periods 0 predicts over nothing: the loop is judged (and refused)
+    as the plain law is, never left unjudged by --strict."""
+    r = cli(SIMULATE, *DIRECT_1KHZ, "--predict", "--delay-periods", "0", "--strict",
+            "--out", str(tmp_path))
+    refused(r, "simulate", "direct at 1000 Hz", "stable from")
+    assert not (tmp_path / "run.csv").exists()
+
+
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_run_strict_refuses_the_direct_law_at_1kHz_before_any_node_starts(tmp_path, mode):
     """scripts/run judges before it takes a ROS domain or starts a node (so this sends nothing);

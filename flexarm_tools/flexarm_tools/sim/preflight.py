@@ -70,8 +70,10 @@ def path_model(scenario, path) -> dict:
         note = (f" (judged at the shortest delay every answer has, {delay_ticks(lat)} "
                 f"period(s) of the driver: the jitter and the late answers of "
                 f"{lat.describe()} add to it and are not modelled)")
+    # with no delay in ticks the run predicts nothing (run_command_path), and neither may the
+    # check: check() refuses a prediction without a delay, and that left the run unjudged
     return dict(delay_periods=delay_ticks(lat), controller_rate_hz=path.controller_rate_hz,
-                predict=path.predict, note=note)
+                predict=path.predict and delay_ticks(lat) > 0, note=note)
 
 
 def add_arguments(p) -> None:
