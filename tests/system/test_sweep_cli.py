@@ -84,6 +84,13 @@ def test_bad_options_are_one_line_errors(tmp_path, capsys):
         assert main(bad + ["--out", str(tmp_path)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("sweep: ")
+    # options argparse itself refuses: one line too, not the usage block first
+    for bad in (["--worker-timeout", "abc"], ["--draws", "x"], ["--no-such-option"]):
+        with pytest.raises(SystemExit) as exc:
+            main(bad + ["--out", str(tmp_path)])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("scripts/sweep: "), err
 
 
 def test_a_task_that_fails_is_an_error_not_an_unstable_draw(tmp_path, capsys, monkeypatch):

@@ -160,6 +160,15 @@ def test_resume_drops_failed_rows_and_reads_the_earlier_layout(tmp_path):
     assert prepare_resume(f, keys) == {0, 1, 3}
     assert [r["id"] for r in csv.DictReader(open(f, newline=""))] == ["0", "1", "3"]
     assert not (tmp_path / "sweep.csv.tmp").exists()
+    # the earlier layout's failed tasks (no figures of a run, or 'task lost') run again too
+    g = tmp_path / "old.csv"
+    g.write_text("id,draw,diverged,stopped,wall_s,error\n"
+                 "0,0,True,True,0.8,run stopped at t = 0.1 s\n"
+                 "1,0,True,True,,FileNotFoundError: no such scenario\n"
+                 "2,0,True,True,,task lost: KilledWorker\n3,0,False,False,0.7,\n")
+    assert prepare_resume(g, keys + ["stopped", "wall_s"]) == {0, 3}
+    rows = {r["id"]: r for r in csv.DictReader(open(g, newline=""))}
+    assert rows["0"]["stop_reason"] == "run stopped at t = 0.1 s" and rows["0"]["error"] == ""
 
 
 def test_robustness_per_grid_point(tmp_path):

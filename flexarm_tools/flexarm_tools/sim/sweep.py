@@ -45,6 +45,7 @@ import numpy as np
 
 from flexarm_msgs_cfg.params import ParameterError
 
+from .cli_simulate import OneLineParser
 from .sweep_tasks import (PARAMS, ROBOT_ENTRIES, ROBOT_GROUPS, build_scenario,  # noqa: F401
                           decay, run_task)
 
@@ -193,6 +194,13 @@ def failed(row: dict) -> bool:
     return bool(row.get("error"))
 
 
+def _old_failed(row: dict) -> bool:
+    """A row of the earlier layout that was a failed task, not a run: those rows were written
+    without the run's figures (no wall_s), and a lost task's error began with 'task lost:'."""
+    err = row.get("error") or ""
+    return bool(err) and (err.startswith("task lost:") or row.get("wall_s", None) == "")
+
+
 def prepare_resume(path: Path, keys: list) -> set:
     """The ids --resume need not run again: the rows of ``path`` with a result. The rows of failed
     tasks are dropped (they run again, one row per id stays), and a file of an earlier layout
@@ -209,7 +217,8 @@ def prepare_resume(path: Path, keys: list) -> set:
     old_layout = "error" in header and "stop_reason" not in header
     if old_layout:
         for r in rows:
-            r["stop_reason"], r["error"] = r.get("error") or "", ""
+            if not _old_failed(r):
+                r["stop_reason"], r["error"] = r.get("error") or "", ""
     kept = [r for r in rows if (r.get("id") or "").isdigit() and not failed(r)]
     new_header = keys + [k for k in header if k not in keys]
     if len(kept) != len(rows) or new_header != header:
@@ -619,7 +628,7 @@ def curve_label(row: dict) -> str:
 
 # ---------------------------------------------------------------------------- main
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="scripts/sweep", description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="parameters: " + "; ".join(f"{k}: {v}" for k, v in
