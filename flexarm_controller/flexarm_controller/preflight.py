@@ -106,9 +106,10 @@ def in_flight(n_delay: int, m: int = 1) -> int:
 
 
 def _held(n_delay: int, m: int, i: int) -> int:
-    """Which answer acts at tick i (0 <= i) of the period that starts at sample k: r for the
-    answer to sample k - r (it acts from tick (k - r) m + D on: r = ceil((D - i) / m), 0 when
-    the current answer already acts)."""
+    """Which answer acts at driver tick k m + i after sample k (0 <= i; past m for the ticks of
+    later periods, as the prediction over the delay asks): r for the answer to sample k - r
+    (it acts from tick (k - r) m + D on: r = ceil((D - i) / m), 0 when the current answer
+    already acts)."""
     return -(-(n_delay - i) // m) if n_delay > i else 0
 
 
