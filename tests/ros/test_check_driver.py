@@ -131,19 +131,25 @@ def timing_fails(st: dict) -> set:
     return {cid for cid, s in st.items() if s == "FAIL" and cid.rsplit(".", 1)[-1] in TIMING}
 
 
-def test_passes_against_good_fake_driver(src_env, tmp_path):
-    # a second window when only timing checks failed in the first (a machine stall); a driver
-    # that is slow or irregular itself fails both
-    for attempt in (1, 2):
-        with running([sys.executable, FAKE, "--fault", "none", "--duration", "60"],
-                     src_env) as drv:
-            rc, rep, out = check_driver(src_env, tmp_path)
+def against_fake(fault, env, tmp_path, retry_if, wait=8.0):
+    """check_driver against the fake driver with ``fault``: (exit code, report, printed text).
+    A second window on the same driver when ``retry_if(statuses)`` holds after the first (a
+    machine stall that failed only timing checks); a driver that is slow or irregular itself
+    fails both. (The same driver: a new one would share the graph with the old one's ghost.)"""
+    with running([sys.executable, FAKE, "--fault", fault, "--duration", "60"], env) as drv:
+        for attempt in (1, 2):
+            window = tmp_path / f"window{attempt}"      # a report of its own each
+            window.mkdir()
+            rc, rep, out = check_driver(env, window, wait=wait)
             assert drv.poll() is None, drv.stdout.read()
-        st = statuses(rep)
-        failed = {cid for cid, s in st.items() if s != "PASS"}
-        if attempt == 1 and failed and failed == timing_fails(st):
-            continue
-        break
+            if attempt == 2 or not retry_if(statuses(rep)):
+                return rc, rep, out
+
+
+def test_passes_against_good_fake_driver(src_env, tmp_path):
+    rc, rep, out = against_fake("none", src_env, tmp_path, lambda st: bool(timing_fails(st)) and
+                                {c for c, s in st.items() if s != "PASS"} == timing_fails(st))
+    st = statuses(rep)
     assert rc == 0, out
     assert set(st.values()) == {"PASS"}, out
     assert rep["result"] == "PASS"
@@ -158,16 +164,13 @@ def test_passes_against_good_fake_driver(src_env, tmp_path):
 @pytest.mark.parametrize("fault", sorted(FAULTS))
 def test_broken_fake_driver_is_caught(fault, src_env, tmp_path):
     code, expected = FAULTS[fault]
-    with running([sys.executable, FAKE, "--fault", fault, "--duration", "60"], src_env) as drv:
-        rc, rep, out = check_driver(src_env, tmp_path, wait=5.0)
-        assert drv.poll() is None, drv.stdout.read()
+    # a WARN-only fault exits 0: a second window if a stall failed a timing check besides it
+    rc, rep, out = against_fake(fault, src_env, tmp_path,
+                                lambda st: code == 0 and bool(timing_fails(st)), wait=5.0)
     st = statuses(rep)
     for cid, want in expected.items():
         assert st.get(cid) == want, f"{fault}: {cid} is {st.get(cid)}, expected {want}\n{out}"
-    # the exit code follows the report: 1 with any FAIL. A WARN-only fault exits 0 unless a
-    # timing check failed besides it (a machine stall, see timing_fails)
-    want_rc = 1 if code == 1 or timing_fails(st) else 0
-    assert rc == want_rc, f"{fault}: exit code {rc}, expected {want_rc}\n{out}"
+    assert rc == code, f"{fault}: exit code {rc}, expected {code}\n{out}"
     # the failing check is named in the printed report
     for cid, want in expected.items():
         assert any(line.startswith(f"{want}  {cid}") for line in out.splitlines()), out
