@@ -175,15 +175,19 @@ def plant_tick_us(n: int = 5000, warm: int = 500) -> dict:
             "plant_tick_us_mean": float(t.mean()), "plant_tick_ticks": int(t.size)}
 
 
-def sweep_figures(quick: bool = False) -> dict:
+def sweep_figures(quick: bool = False, rounds: int = 3) -> dict:
     """Tasks per second of scripts/sweep's engine: a plain loop in this process, a LocalCluster
     of one worker and one of a worker per core (each warmed up first: kernels loaded), on the
-    same tasks (paper-3.2-constant, law 3.2 sampled at 1 kHz, 10 s, eps varied)."""
+    same tasks (paper-3.2-constant, law 3.2 sampled at 1 kHz, 10 s, eps varied). The two
+    clusters run in turns, ``rounds`` times: this machine's speed drifts by tens of % within
+    seconds, so one timing of each, minutes apart, made the ratio anything from 1.2 to 2.0.
+    The figures are the best round of each (the least disturbed); every round is kept."""
     from dask.distributed import Client
 
     from ..sim.sweep import default_workers, execute, local_cluster, make_specs, parse_param
     from ..sim.sweep_tasks import warm_up
     n = 8 if quick else 24
+    rounds = 1 if quick else rounds
     specs = make_specs("paper-3.2-constant",
                        {"duration": 10.0, "rate_hz": 1000.0, "discretization": "sampled"},
                        [parse_param(f"eps=1e-6:1e-4:{n}:log")], 0, 0, [])
@@ -197,16 +201,22 @@ def sweep_figures(quick: bool = False) -> dict:
         assert len(rows) == len(specs)
         return wall
     warm_up()
-    plain = timed(None)
+    plain = min(timed(None) for _ in range(rounds))
     out["sweep_tasks_per_s_plain"] = n / plain
-    for key, workers in (("1worker", 1), ("allcores", default_workers())):
-        with local_cluster(workers) as cluster, Client(cluster) as client:
+    walls = {"1worker": [], "allcores": []}
+    with local_cluster(1) as c1, Client(c1) as one, \
+            local_cluster(default_workers()) as call, Client(call) as every:
+        for client in (one, every):
             client.run(warm_up)
-            wall = timed(client)
-        out[f"sweep_tasks_per_s_{key}"] = n / wall
-        if workers == 1:
-            out["sweep_task_overhead_ms"] = (wall - plain) / n * 1e3
+        for _ in range(rounds):
+            walls["1worker"].append(timed(one))
+            walls["allcores"].append(timed(every))
+    for key, w in walls.items():
+        out[f"sweep_tasks_per_s_{key}"] = n / min(w)
+        out[f"sweep_wall_s_{key}_rounds"] = w
+    out["sweep_task_overhead_ms"] = (min(walls["1worker"]) - plain) / n * 1e3
     out["sweep_speedup"] = out["sweep_tasks_per_s_allcores"] / out["sweep_tasks_per_s_1worker"]
+    out["sweep_speedup_rounds"] = [a / b for a, b in zip(walls["1worker"], walls["allcores"])]
     out["sweep_tasks"] = n
     return out
 
