@@ -27,7 +27,7 @@ from rclpy.signals import SignalHandlerOptions
 from . import contract
 from .dds_env import (CWD_PROFILE, DDS_PROFILE, PROFILES_ENV,  # noqa: F401 (re-exported)
                       PUBLICATION_MODE_ENV, dds_environment, socket_buffer_shortfall)
-from .params import ParameterError
+from .params import ParameterError, load_ros_parameters_file, params_file_arguments
 from .scenario import Scenario, load_scenario
 
 MAX_WAIT_NS = 50_000_000   # longest single wait: bounds the reaction to SIGINT/SIGTERM
@@ -494,6 +494,12 @@ def run_main(node_name: str, make_and_run, args=None) -> int:
     rclpy parameter exception) becomes one line on stderr and exit code 2, SIGINT/SIGTERM
     exit code 0."""
     STOP.install()
+    try:     # rcl ignores a --params-file without a ros__parameters entry: refuse it first
+        for path in params_file_arguments(sys.argv if args is None else args):
+            load_ros_parameters_file(path)
+    except ParameterError as exc:
+        print(f"{node_name}: invalid parameter: {exc}", file=sys.stderr)
+        return 2
     dds_environment(os.environ)          # read by rmw_fastrtps at rclpy.init
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

@@ -225,6 +225,44 @@ _PARSED: OrderedDict = OrderedDict()
 _PARSED_MAX = 32
 
 
+def params_file_arguments(args) -> list[str]:
+    """The files given as ``--params-file FILE`` among a node's ROS arguments (after
+    ``--ros-args``, until ``--``), in order."""
+    files, ros = [], False
+    for i, a in enumerate(args):
+        if a == "--ros-args":
+            ros = True
+        elif a == "--":
+            ros = False
+        elif ros and a == "--params-file" and i + 1 < len(args):
+            files.append(args[i + 1])
+    return files
+
+
+def load_ros_parameters_file(path: str | os.PathLike) -> dict:
+    """A ROS 2 parameters file (``<node name>: {ros__parameters: {...}}``, the node name may be
+    ``/**``). rcl silently applies nothing from a file without such an entry, so a scenario file
+    given as ``--params-file`` ran the node on its default scenario, waiting for a plant: it
+    is refused with one line saying where a scenario goes."""
+    data = load_yaml(path)
+    if any(isinstance(e, dict) and isinstance(e.get("ros__parameters"), dict)
+           for e in data.values()):
+        return data
+    name = Path(path).name
+    if "scenario" in data:
+        hint = (f"--params-file {name}: a scenario file, not a ROS 2 parameters file (give it "
+                f"as -p scenario:={path})")
+        from .scenario import load_scenario      # lazy: scenario.py imports this module
+        try:
+            load_scenario(path)
+        except ParameterError as exc:             # what the node would say of it, too
+            raise ParameterError(f"{hint}; and {exc}") from None
+        raise ParameterError(hint)
+    raise ParameterError(f"--params-file {name}: not a ROS 2 parameters file (no "
+                         f"'<node name>: ros__parameters:' entry; top-level keys: "
+                         f"{', '.join(map(str, list(data)[:5]))})")
+
+
 def load_yaml(path: str | os.PathLike) -> dict:
     """Read a YAML mapping; a syntax error, binary bytes, an empty file or a non-mapping top
     level is one line naming the file."""

@@ -117,6 +117,8 @@ def test_bad_scenario_while_another_setup_runs(fresh, tmp_path):
      ["s.yaml:4", "scenario.controler"]),
     ("simulate", ["--scenario", "{tmp}/nope.yaml", "--out", "{tmp}/o"], ["nope.yaml", "not found"]),
     ("soak", ["--scenario", "{tmp}/s.yaml", "--duration", "5"], ["s.yaml:4", "scenario.controler"]),
+    ("ros2run", ["flexarm_controller", "controller_node", "--ros-args", "--params-file",
+                 "{tmp}/s.yaml"], ["-p scenario:=", "s.yaml:4", "scenario.controler"]),
     ("bench", ["--only", "offline", "--json", "/proc/flexarm-first-use.json"],
      ["--json", "/proc/flexarm-first-use.json", "cannot write"]),
 ])

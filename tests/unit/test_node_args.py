@@ -37,3 +37,20 @@ def test_bad_scenario_refused_before_setup(tmp_path, capsys, edit, words):
     assert err.count("\n") == 1 and "bad.yaml" in err and all(w in err for w in words)
     args[-1] = "scenario:=paper-3.2-sine"
     assert precheck.check("flexarm_tools.ops.node_args", args) == precheck.PASSED
+    # the scenario file given as --params-file: rcl would apply nothing of it (no
+    # ros__parameters), and the node ran its default scenario waiting for a plant
+    args = ["flexarm_controller", "controller_node", "--ros-args", "--params-file", str(bad)]
+    assert precheck.check("flexarm_tools.ops.node_args", args) == precheck.BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"-p scenario:={bad}" in err and all(w in err for w in words)
+
+
+def test_a_file_without_ros_parameters_is_refused(tmp_path):
+    from flexarm_msgs_cfg.params import ParameterError, find_config
+    with pytest.raises(ParameterError, match="a scenario file, not a ROS 2 parameters file"):
+        scenario_argument(["--ros-args", "--params-file",
+                           str(find_config("scenarios/paper-3.2-sine.yaml"))])
+    f = tmp_path / "g.yaml"
+    f.write_text("controller:\n  law: '3.2'\n")
+    with pytest.raises(ParameterError, match="not a ROS 2 parameters file.*controller"):
+        scenario_argument(["--ros-args", "--params-file", str(f)])

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import sys
 
-from flexarm_msgs_cfg.params import ParameterError, load_yaml
+from flexarm_msgs_cfg.params import ParameterError, load_ros_parameters_file
 
 
 def scenario_argument(args: list[str]) -> str | None:
     """The ``scenario`` parameter among ROS arguments (the last given wins, as in rcl); None
-    if none is given."""
+    if none is given. A ``--params-file`` that is not a ROS 2 parameters file is refused
+    (`load_ros_parameters_file`), as the node refuses it."""
     found = None
     ros = False
     it = iter(range(len(args)))
@@ -34,7 +35,7 @@ def scenario_argument(args: list[str]) -> str | None:
                 found = value
             next(it, None)
         elif ros and a == "--params-file" and i + 1 < len(args):
-            data = load_yaml(args[i + 1])
+            data = load_ros_parameters_file(args[i + 1])
             for entry in data.values():
                 params = entry.get("ros__parameters") if isinstance(entry, dict) else None
                 if isinstance(params, dict) and "scenario" in params:
