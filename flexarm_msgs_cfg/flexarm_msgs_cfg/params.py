@@ -239,24 +239,44 @@ def params_file_arguments(args) -> list[str]:
     return files
 
 
+def ros_parameter_entries(data: dict, namespace: str = "", depth: int = 0) -> list:
+    """The node entries of a ROS 2 parameters file as rcl reads them: ``(node path, its
+    ros__parameters)`` for ``<node>: {ros__parameters: ...}`` and for nodes nested under
+    namespaces (``robot: {flexarm_plant: {ros__parameters: ...}}`` is ``/robot/flexarm_plant``).
+    Parameter values are not searched; nesting deeper than 16 levels is not a node path."""
+    found = []
+    for key, value in data.items():
+        if not isinstance(value, dict) or key == "ros__parameters" or depth >= 16:
+            continue
+        node = f"{namespace}/{str(key).strip('/')}"
+        if isinstance(value.get("ros__parameters"), dict):
+            found.append((node, value["ros__parameters"]))
+        found += ros_parameter_entries(value, node, depth + 1)
+    return found
+
+
 def load_ros_parameters_file(path: str | os.PathLike) -> dict:
     """A ROS 2 parameters file (``<node name>: {ros__parameters: {...}}``, the node name may be
-    ``/**``). rcl silently applies nothing from a file without such an entry, so a scenario file
-    given as ``--params-file`` ran the node on its default scenario, waiting for a plant: it
-    is refused with one line saying where a scenario goes."""
+    ``/**`` or nested under namespaces: `ros_parameter_entries`). rcl silently applies nothing
+    from a file without such an entry, so a scenario file given as ``--params-file`` ran the
+    node on its default scenario, waiting for a plant: it is refused with one line saying where
+    a scenario goes."""
     data = load_yaml(path)
-    if any(isinstance(e, dict) and isinstance(e.get("ros__parameters"), dict)
-           for e in data.values()):
+    if ros_parameter_entries(data):
         return data
     name = Path(path).name
     if "scenario" in data:
         hint = (f"--params-file {name}: a scenario file, not a ROS 2 parameters file (give it "
                 f"as -p scenario:={path})")
-        from .scenario import load_scenario      # lazy: scenario.py imports this module
-        try:
-            load_scenario(path)
+        from .scenario import Scenario           # lazy: scenario.py imports this module
+        try:      # the file as read, not looked up by name again (s.txt is not s.txt.yaml)
+            Scenario.from_dict(data, str(path), Path(path).parent)
         except ParameterError as exc:             # what the node would say of it, too
             raise ParameterError(f"{hint}; and {exc}") from None
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException:   # its physics cannot be judged here (the
+            pass                # first-use check's stand-ins: precheck.NotJudged); refused anyway
         raise ParameterError(hint)
     raise ParameterError(f"--params-file {name}: not a ROS 2 parameters file (no "
                          f"'<node name>: ros__parameters:' entry; top-level keys: "

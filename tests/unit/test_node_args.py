@@ -54,3 +54,65 @@ def test_a_file_without_ros_parameters_is_refused(tmp_path):
     f.write_text("controller:\n  law: '3.2'\n")
     with pytest.raises(ParameterError, match="not a ROS 2 parameters file.*controller"):
         scenario_argument(["--ros-args", "--params-file", str(f)])
+
+
+def test_namespaced_parameters_file_is_read_as_rcl_reads_it(tmp_path):
+    """rcl takes a node entry nested under namespaces (``robot: {flexarm_plant:
+    {ros__parameters: ...}}`` is the node /robot/flexarm_plant): such a file is a parameters
+    file, and its scenario is the one the check loads; a ``ros__parameters`` key inside a
+    node's parameters is a parameter, not a node entry."""
+    f = tmp_path / "ns.yaml"
+    f.write_text("robot:\n  arm1:\n    flexarm_plant:\n      ros__parameters:\n"
+                 "        scenario: nested.yaml\n        rate: 250.0\n")
+    assert scenario_argument(["--ros-args", "--params-file", str(f)]) == "nested.yaml"
+    from flexarm_msgs_cfg.params import load_yaml, ros_parameter_entries
+    assert ros_parameter_entries(load_yaml(f)) == [
+        ("/robot/arm1/flexarm_plant", {"scenario": "nested.yaml", "rate": 250.0})]
+    g = tmp_path / "inner.yaml"
+    g.write_text("settings:\n  ros__parameters_note: 1\n  group:\n    x: 1\n")
+    assert ros_parameter_entries(load_yaml(g)) == []
+
+
+def test_node_refuses_a_scenario_given_as_params_file_before_ros(capsys, monkeypatch):
+    """The node's own check (node_support.run_main): a scenario file as --params-file is one
+    line and exit code 2, before rclpy.init (rcl would apply nothing of it and the node would
+    wait for a plant on its default scenario); the node is not built."""
+    import signal
+    from flexarm_msgs_cfg import node_support
+    from flexarm_msgs_cfg.params import find_config
+    monkeypatch.setattr(signal, "signal", lambda *a: None)   # run_main installs the nodes'
+    monkeypatch.setattr(node_support.rclpy, "init",
+                        lambda **kw: pytest.fail("rclpy.init reached"))
+    scen = str(find_config("scenarios/paper-3.2-sine.yaml"))
+    built = []
+    code = node_support.run_main("flexarm_controller", built.append,
+                                 ["controller_node", "--ros-args", "--params-file", scen])
+    err = capsys.readouterr().err
+    assert code == 2 and not built
+    assert err.count("\n") == 1 and "a scenario file, not a ROS 2 parameters file" in err
+
+
+def test_good_scenario_as_params_file_is_refused_on_first_use(tmp_path, monkeypatch, capsys):
+    """A valid scenario given as --params-file is as wrong as a bad one (rcl applies nothing of
+    it). On first use the light check cannot judge its physics (numba's stand-in raises
+    precheck.NotJudged): the file is still refused in one line, not passed on to minutes of
+    setup; a scenario under another suffix is read as given, not looked up as NAME.yaml."""
+    from flexarm_msgs_cfg import scenario
+    from flexarm_msgs_cfg.params import find_config
+    good = find_config("scenarios/paper-3.2-sine.yaml").read_text()
+    txt = tmp_path / "s.txt"
+    txt.write_text(good.replace("  controller:", "  controler:"))
+    args = ["flexarm_controller", "controller_node", "--ros-args", "--params-file", str(txt)]
+    assert precheck.check("flexarm_tools.ops.node_args", args) == precheck.BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "controler" in err and "not found" not in err
+
+    def unjudged(*a, **kw):
+        raise precheck.NotJudged("kernel needs numba")
+    monkeypatch.setattr(scenario.Scenario, "from_dict", classmethod(unjudged))
+    ok = tmp_path / "ok.yaml"
+    ok.write_text(good)
+    args[-1] = str(ok)
+    assert precheck.check("flexarm_tools.ops.node_args", args) == precheck.BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a scenario file, not a ROS 2 parameters file" in err

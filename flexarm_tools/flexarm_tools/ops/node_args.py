@@ -4,7 +4,7 @@ given, checked before the minutes of setup, as scripts/simulate and scripts/run 
     python -m flexarm_tools.precheck flexarm_tools.ops.node_args PKG EXE [--ros-args ...]
 
 A node takes its scenario from the parameter ``scenario`` (``-p scenario:=FILE`` or a
-``--params-file``, whose ``ros__parameters`` of any node entry count). Without rclpy, which the
+``--params-file``, whose ``ros__parameters`` of any node entry count, namespaced ones too). Without rclpy, which the
 light check environment lacks, this reads those the way rcl does for the one parameter and
 loads the file with the scenario loader the node uses: a misspelled key or an angle without a
 unit is the same one line, exit code 2. Anything else (the other parameters, their ranges) is
@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import sys
 
-from flexarm_msgs_cfg.params import ParameterError, load_ros_parameters_file
+from flexarm_msgs_cfg.params import (ParameterError, load_ros_parameters_file,
+                                     ros_parameter_entries)
 
 
 def scenario_argument(args: list[str]) -> str | None:
@@ -36,9 +37,8 @@ def scenario_argument(args: list[str]) -> str | None:
             next(it, None)
         elif ros and a == "--params-file" and i + 1 < len(args):
             data = load_ros_parameters_file(args[i + 1])
-            for entry in data.values():
-                params = entry.get("ros__parameters") if isinstance(entry, dict) else None
-                if isinstance(params, dict) and "scenario" in params:
+            for _, params in ros_parameter_entries(data):
+                if "scenario" in params:
                     found = str(params["scenario"])
             next(it, None)
     return found
