@@ -88,7 +88,9 @@ def test_realtime_on_estimates_has_the_estimate_columns(repo_root, tmp_path, ros
     command_fresh last; a row has its sample's whole estimate or NaN in all of them (never a
     neighbour's, never a partial one), and the report counts the rows without one."""
     out = tmp_path / "rt"
-    r = _run(repo_root, out, ros_domain_id, "--mode", "realtime", "--duration", "2",
+    # 4 s: a stall of the machine of 0.15 s (seen beside other runs: the answers of 37 samples
+    # came back 150 ms late and were refused as stale) is 4 % of the run, not 8 % of 2 s
+    r = _run(repo_root, out, ros_domain_id, "--mode", "realtime", "--duration", "4",
              rate=RT_RATE)
     info = json.loads((out / "run_info.json").read_text())
     # a run whose estimator stopped, or whose plant stopped (the plain-effort loop on
@@ -126,6 +128,13 @@ def test_realtime_on_estimates_has_the_estimate_columns(repo_root, tmp_path, ros
     obeyed = max(st["accepted_effort"], st["accepted_feedback"]) / max(st["periods"], 1)
     assert r.returncode == 0, f"scripts/run failed ({r.returncode}): {info['error']}"
     assert have.mean() > 0.9, f"{int(have.sum())} of {len(data)} rows have an estimate"
-    assert obeyed >= 0.9, f"the plant took commands on {obeyed:.0%} of its periods"
+    # what a failure needs to be explained: a late start (rows before the first fresh
+    # command), or answers that came too late during the run (a stall of the machine)
+    fresh = data[:, header.index(FRESH_COLUMN)] == 1
+    late = int(np.argmax(fresh)) if fresh.any() else len(data)
+    assert obeyed >= 0.9, (f"the plant took commands on {obeyed:.0%} of its periods ({late} "
+                           f"rows before the first fresh command, {int((~fresh).sum())} rows "
+                           f"without one; missed_periods {st.get('missed_periods')}, "
+                           f"{st.get('rejected_stale')} answers refused as stale)")
     assert st["accepted_feedback"] > 0 and st["driver_estimate"]["counters"]["accepted"] > 0
     assert len(data) > rt_samples(1.0)
