@@ -136,14 +136,17 @@ def against_fake(fault, env, tmp_path, retry_if, wait=8.0):
     A second window on the same driver when ``retry_if(statuses)`` holds after the first (a
     machine stall that failed only timing checks); a driver that is slow or irregular itself
     fails both. (The same driver: a new one would share the graph with the old one's ghost.)"""
-    with running([sys.executable, FAKE, "--fault", fault, "--duration", "60"], env) as drv:
+    # the driver outlives both windows: each is up to `wait` + 2 s of listening + start-up
+    earlier = ""
+    with running([sys.executable, FAKE, "--fault", fault, "--duration", "120"], env) as drv:
         for attempt in (1, 2):
             window = tmp_path / f"window{attempt}"      # a report of its own each
             window.mkdir()
             rc, rep, out = check_driver(env, window, wait=wait)
             assert drv.poll() is None, drv.stdout.read()
             if attempt == 2 or not retry_if(statuses(rep)):
-                return rc, rep, out
+                return rc, rep, earlier + out
+            earlier = f"first window (exit {rc}), retried:\n{out}\nsecond window:\n"
 
 
 def test_passes_against_good_fake_driver(src_env, tmp_path):
