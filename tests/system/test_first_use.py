@@ -98,6 +98,12 @@ def test_bad_scenario_while_another_setup_runs(fresh, tmp_path):
     scen.write_text(BAD_SCENARIO)
     tag = hashlib.sha256(str(fresh).encode()).hexdigest()[:16]
     lock = Path(os.environ.get("TMPDIR", "/tmp")) / f"flexarm-setup-{tag}.lock"
+    # the lock held below is the setup's own: a first-use check creates this very file (were
+    # the name setup gives it another, the test would hold a lock nobody takes)
+    lock.unlink(missing_ok=True)
+    r = run(fresh, "simulate", "--scenario", str(scen), "--out", str(tmp_path / "out"),
+            timeout=60)
+    assert r.returncode == 2 and lock.exists(), (r.returncode, r.stderr)
     with open(lock, "w") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)          # as the other setup's `flock 9`
         r = run(fresh, "simulate", "--scenario", str(scen), "--out", str(tmp_path / "out"),
