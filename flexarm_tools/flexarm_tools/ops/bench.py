@@ -184,7 +184,8 @@ def sweep_figures(quick: bool = False, rounds: int = 3) -> dict:
     The figures are the best round of each (the least disturbed); every round is kept."""
     from dask.distributed import Client
 
-    from ..sim.sweep import default_workers, execute, local_cluster, make_specs, parse_param
+    from ..sim.sweep import (default_workers, execute, failed, local_cluster, make_specs,
+                             parse_param)
     from ..sim.sweep_tasks import warm_up
     n = 8 if quick else 24
     rounds = 1 if quick else rounds
@@ -199,6 +200,12 @@ def sweep_figures(quick: bool = False, rounds: int = 3) -> dict:
         execute(specs, rows.append, client)
         wall = time.perf_counter() - t0
         assert len(rows) == len(specs)
+        # a failed task's row (sweep.failed: an error, no run) takes milliseconds: timing those
+        # would give excellent tasks/s and speedups of a sweep that ran nothing
+        bad = [r for r in rows if failed(r)]
+        if bad:
+            raise RuntimeError(f"sweep bench: {len(bad)} of {len(rows)} tasks failed, no timing; "
+                               f"the first, id {bad[0]['id']}: {bad[0]['error']}")
         return wall
     warm_up()
     plain = min(timed(None) for _ in range(rounds))

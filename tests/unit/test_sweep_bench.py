@@ -1,0 +1,30 @@
+"""scripts/bench's sweep figures time runs, not failures: a task that fails gives its error row in
+milliseconds, so a timing of failed rows would read as an excellent tasks/s and speedup."""
+from __future__ import annotations
+
+import pytest
+
+
+class _NoCluster(Exception):
+    """The bench went on to the clusters after the plain loop."""
+
+
+def test_the_sweep_bench_refuses_to_time_failed_tasks(monkeypatch):
+    from flexarm_tools.ops.bench import sweep_figures
+    from flexarm_tools.sim import sweep, sweep_tasks
+    real_execute = sweep.execute
+
+    def missing_scenario(spec):
+        raise FileNotFoundError(f"{spec['scenario']}.yaml: no such file")
+
+    def cluster(workers=None):
+        raise _NoCluster
+
+    # every task fails as on a worker without the scenario file; no compiled run at all
+    monkeypatch.setattr(sweep, "execute", lambda specs, on_result, client=None:
+                        real_execute(specs, on_result, client, func=missing_scenario))
+    monkeypatch.setattr(sweep, "local_cluster", cluster)
+    monkeypatch.setattr(sweep_tasks, "warm_up", lambda: True)
+    with pytest.raises(RuntimeError, match=r"8 of 8 tasks failed.*id 0: FileNotFoundError: "
+                                           r"paper-3.2-constant.yaml: no such file"):
+        sweep_figures(quick=True)
