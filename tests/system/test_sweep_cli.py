@@ -160,3 +160,44 @@ def test_draws_over_a_grid_give_one_robustness_line_per_point(tmp_path, capsys):
     assert [p["point"]["command"] for p in summary["points"]] == ["effort", "feedback"]
     for ext in ("png", "svg"):
         assert (tmp_path / f"robustness.{ext}").stat().st_size > 1000
+
+
+def test_resume_on_a_full_disk_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
+    """--resume rewrites a sweep.csv of the earlier layout before it runs anything; a full disk
+    then is one line naming the file, exit 2, and no sweep.csv.tmp (it was a traceback)."""
+    import errno
+    import os
+    text = "id,draw,diverged,error\n0,0,False,\n"
+    (tmp_path / "sweep.csv").write_text(text)
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(os, "fsync", full)
+    args = ["--scenario", "paper-3.2-constant", "--param", "eps=1e-6,1e-5", "--duration", "0.1",
+            "--no-progress", "--resume", "--out", str(tmp_path)]
+
+    def one_line():
+        err = capsys.readouterr().err.strip().splitlines()
+        err = [ln for ln in err if "pre-flight" not in ln]
+        assert len(err) == 1, err
+        return err[0]
+    capsys.readouterr()
+    assert main(args) == 2
+    line = one_line()
+    assert line.startswith("sweep: --resume: ") and str(tmp_path / "sweep.csv") in line
+    assert "No space left on device" in line
+    assert (tmp_path / "sweep.csv").read_text() == text
+    assert not (tmp_path / "sweep.csv.tmp").exists()
+    # a directory the sweep cannot write in: its spec is the first file written
+    import pathlib
+    real_write = pathlib.Path.write_text
+
+    def read_only(self, *a, **kw):
+        if self.name == "sweep_spec.json":
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+        return real_write(self, *a, **kw)
+    monkeypatch.setattr(pathlib.Path, "write_text", read_only)
+    (tmp_path / "sweep_spec.json").unlink()
+    assert main(args) == 2
+    line = one_line()
+    assert str(tmp_path / "sweep_spec.json") in line and "Read-only file system" in line

@@ -210,3 +210,25 @@ def test_local_cluster_workers_follow_the_cpu_affinity(monkeypatch):
     assert sweep.default_workers() == 1
     monkeypatch.delattr(os, "sched_getaffinity")
     assert sweep.default_workers() == 64
+
+
+def test_resume_on_a_full_disk_keeps_the_old_file_and_no_tmp(tmp_path, monkeypatch):
+    """A file of the earlier layout is rewritten for --resume; when that write fails (here: a
+    full disk at fsync) the OSError is raised for the command to name, the file is as it was
+    and no sweep.csv.tmp is left behind."""
+    import errno
+    import os
+
+    from flexarm_tools.sim.sweep import prepare_resume
+    f = tmp_path / "sweep.csv"
+    text = "id,draw,diverged,error\n0,0,True,run stopped at t = 0 s\n1,0,False,\n"
+    f.write_text(text)
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError, match="No space left"):
+        prepare_resume(f, ["id", "draw", "diverged", "stop_reason", "error"])
+    assert f.read_text() == text
+    assert not (tmp_path / "sweep.csv.tmp").exists()
+

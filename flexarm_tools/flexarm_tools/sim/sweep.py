@@ -205,7 +205,8 @@ def prepare_resume(path: Path, keys: list) -> set:
     """The ids --resume need not run again: the rows of ``path`` with a result. The rows of failed
     tasks are dropped (they run again, one row per id stays), and a file of an earlier layout
     (no ``stop_reason``: its ``error`` was why the run stopped) gets today's columns; the file is
-    rewritten only then, atomically (a kill leaves the old or the new one)."""
+    rewritten only then, atomically (a kill leaves the old or the new one; an OSError, e.g. a
+    full disk, leaves the old one and no ``sweep.csv.tmp``)."""
     if not path.exists() or path.stat().st_size == 0:
         return set()
     with open(path, newline="") as fh:
@@ -223,14 +224,20 @@ def prepare_resume(path: Path, keys: list) -> set:
     new_header = keys + [k for k in header if k not in keys]
     if len(kept) != len(rows) or new_header != header:
         tmp = path.with_suffix(".csv.tmp")
-        with open(tmp, "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(new_header)
-            for r in kept:
-                w.writerow([r.get(k) or "" for k in new_header])
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(new_header)
+                for r in kept:
+                    w.writerow([r.get(k) or "" for k in new_header])
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        finally:
+            try:
+                tmp.unlink(missing_ok=True)     # gone after os.replace; a half file otherwise
+            except OSError:
+                pass
     return {int(r["id"]) for r in kept}
 
 
@@ -722,12 +729,22 @@ def main(argv=None) -> int:
             print(f"sweep: --resume: {out / SPEC} was written by another sweep "
                   f"({old.get('argv')}); use the same options or another --out", file=sys.stderr)
             return 2
-    (out / SPEC).write_text(json.dumps(sweep_spec, indent=1))
+    try:
+        (out / SPEC).write_text(json.dumps(sweep_spec, indent=1))
+    except OSError as exc:           # a read-only directory, a full disk
+        print(f"sweep: --out {args.out}: cannot write {out / SPEC} ({exc.strerror or exc})",
+              file=sys.stderr)
+        return 2
     keys = result_keys(specs)
     try:
         done = prepare_resume(results, keys) if args.resume else set()
     except (ValueError, csv.Error) as exc:    # UnicodeDecodeError is a ValueError
         print(f"sweep: --resume: {results}: not a sweep's results ({exc})", file=sys.stderr)
+        return 2
+    except OSError as exc:           # reading it, or writing its new layout (a full disk)
+        where = f"{exc.filename}: " if exc.filename and str(exc.filename) != str(results) else ""
+        print(f"sweep: --resume: {results}: cannot read or rewrite it "
+              f"({where}{exc.strerror or exc})", file=sys.stderr)
         return 2
     todo = [s for s in specs if s["id"] not in done]
     sink = ResultSink(results, keys, append=args.resume)
