@@ -21,11 +21,18 @@ def test_sweep_runs_and_orders_the_damping(tmp_path):
                "--duration", "20", "--rate", "1000", "--discretization", "sampled",
                "--out", str(tmp_path)])
     assert rc == 0
-    rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
+    rows = _sweep_json(tmp_path / "sweep.json")["rows"]
     rates = [r["decay_rate_per_s"] for r in rows]
     assert abs(rates[0]) < 0.01 < rates[1] < rates[2]
     assert (tmp_path / "decay.png").stat().st_size > 1000
     assert main(["--param", "nope=1", "--out", str(tmp_path)]) == 2
+
+
+def _sweep_json(path):
+    """sweep.json read as strict JSON (jq, JavaScript): no bare NaN or Infinity."""
+    def refuse(name):
+        raise ValueError(f"{path}: not strict JSON ({name})")
+    return json.loads(path.read_text(), parse_constant=refuse)
 
 
 def _rows(path):
@@ -70,7 +77,7 @@ def test_draws_of_model_mismatch_give_a_robustness_summary(tmp_path):
                "--discretization", "sampled", "--workers", "2", "--no-progress",
                "--out", str(tmp_path)])
     assert rc == 0
-    out = json.loads((tmp_path / "sweep.json").read_text())
+    out = _sweep_json(tmp_path / "sweep.json")
     rows = out["rows"]
     assert len(rows) == 4 and {r["draw"] for r in rows} == {0, 1, 2, 3}
     assert out["robustness"]["stable"] == sum(not r["diverged"] for r in rows)
@@ -122,8 +129,9 @@ def test_a_task_that_fails_is_an_error_not_an_unstable_draw(tmp_path, capsys, mo
         assert "mine.yaml" in r["error"] and "\n" not in r["error"]
         assert r["diverged"] == "" and r["stopped"] == ""        # no verdict: not a run
         assert r["mismatch_Mp"] != ""                            # which draw it was
-    summary = json.loads((out / "sweep.json").read_text())["robustness"]
+    summary = _sweep_json(out / "sweep.json")["robustness"]
     assert summary["draws"] == 0 and summary["failed"] == 4
+    assert summary["stable_fraction"] is None          # no draw finished: no share (was NaN)
     assert "stable in" not in summary["text"] and "4 tasks failed" in summary["text"]
     last = err.strip().splitlines()[-1]
     assert last.startswith("sweep: 4 of 4 tasks failed") and "mine.yaml" in last
@@ -136,7 +144,7 @@ def test_a_task_that_fails_is_an_error_not_an_unstable_draw(tmp_path, capsys, mo
     rows = _rows(out / "sweep.csv")
     assert sorted(int(r["id"]) for r in rows) == [0, 1, 2, 3]
     assert all(r["error"] == "" and r["diverged"] in ("True", "False") for r in rows)
-    summary = json.loads((out / "sweep.json").read_text())["robustness"]
+    summary = _sweep_json(out / "sweep.json")["robustness"]
     assert summary["failed"] == 0 and summary["draws"] == 4
     assert summary["stable"] == sum(r["diverged"] == "False" for r in rows)
 
@@ -156,7 +164,7 @@ def test_draws_over_a_grid_give_one_robustness_line_per_point(tmp_path, capsys):
         "sweep: command=feedback: stable in 100 % of 2 draws with late_fraction in [0, 0.05]",
         "sweep: pooled over 2 grid points: stable in 50 % of 4 draws with late_fraction in "
         "[0, 0.05]"]
-    summary = json.loads((tmp_path / "sweep.json").read_text())["robustness"]
+    summary = _sweep_json(tmp_path / "sweep.json")["robustness"]
     assert [p["point"]["command"] for p in summary["points"]] == ["effort", "feedback"]
     for ext in ("png", "svg"):
         assert (tmp_path / f"robustness.{ext}").stat().st_size > 1000

@@ -232,3 +232,26 @@ def test_resume_on_a_full_disk_keeps_the_old_file_and_no_tmp(tmp_path, monkeypat
     assert f.read_text() == text
     assert not (tmp_path / "sweep.csv.tmp").exists()
 
+
+def test_sweep_json_is_strict_json_with_null_for_what_is_not_finite():
+    """A grid point where every task failed has no stable share, a short run no decay rate, a
+    stopped run no finite theta error: null in sweep.json, which strict readers (jq,
+    JavaScript) refuse as bare NaN or Infinity."""
+    import json
+
+    from flexarm_tools.sim.sweep import strict_json
+    s = robustness([{"id": 0, "error": "task lost: KilledWorker"}], [])
+    assert s["draws"] == 0 and s["stable_fraction"] is None
+    rows = [{"id": 0, "decay_rate_per_s": float("nan"), "theta_err_max_last_s": float("inf"),
+             "half_life_s": -float("inf"), "t_end": 3.0, "diverged": True, "stop_reason": ""}]
+    text = strict_json({"robustness": dict(s, points=[s]), "rows": rows, "n": (1, np.nan)})
+
+    def refuse(name):
+        raise ValueError(f"not strict JSON: {name}")
+    out = json.loads(text, parse_constant=refuse)
+    assert out["robustness"]["stable_fraction"] is None
+    assert out["robustness"]["points"][0]["stable_fraction"] is None
+    assert out["rows"] == [{"id": 0, "decay_rate_per_s": None, "theta_err_max_last_s": None,
+                            "half_life_s": None, "t_end": 3.0, "diverged": True,
+                            "stop_reason": ""}]
+    assert out["n"] == [1, None]

@@ -17,7 +17,8 @@ its workers, or an exception in it, e.g. a worker that cannot read the scenario)
 its one-line ``error`` and no verdict: it is left out of the maps and the robustness share,
 ``--resume`` runs it again, and the sweep exits 1 after writing everything else. A run that
 diverged is a result (``diverged``, why it stopped in ``stop_reason``), not an error. At the end: DIR/sweep.json (the spec,
-every row, the robustness summary), DIR/decay.png/.svg (oscillation energy against time), for two
+every row, the robustness summary; strict JSON, null for a figure that is not finite, which
+sweep.csv keeps as nan or inf), DIR/decay.png/.svg (oscillation energy against time), for two
 swept axes the stability maps DIR/map_<figure>.png/.svg (decay rate, theta error RMS, diverged),
 and for draws DIR/robustness.png/.svg with the line "stable in 97 % of 200 draws with ...": with
 swept parameters one such line per grid point (and one distribution per point in the figure),
@@ -432,7 +433,7 @@ def robustness(rows: list, mismatch: list, latency_draws: list = ()) -> dict:
                  "H(q) is indefinite at the initial state)")
     if n_failed:
         text += f"; {n_failed} task{'s' if n_failed != 1 else ''} failed"
-    return {"draws": n, "stable": stable, "stable_fraction": stable / n if n else float("nan"),
+    return {"draws": n, "stable": stable, "stable_fraction": stable / n if n else None,
             "model_invalid": invalid, "failed": n_failed, "text": text}
 
 
@@ -836,10 +837,9 @@ def main(argv=None) -> int:
         print(f"sweep: {curve_label(r)}: decay rate {_num(r, 'decay_rate_per_s'):.4g} 1/s, "
               f"theta error RMS {_num(r, 'theta_err_rms_last_half'):.3g} rad"
               f"{', DIVERGED' if r.get('diverged') else ''}", file=sys.stderr)
-    (out / "sweep.json").write_text(json.dumps(
+    (out / "sweep.json").write_text(strict_json(
         {"scenario": base.name, "spec": sweep_spec, "robustness": summary,
-         "failed": len(bad), "wall_s": time.monotonic() - t0, "rows": rows}, indent=1,
-        default=str))
+         "failed": len(bad), "wall_s": time.monotonic() - t0, "rows": rows}))
     files.append("sweep.json")
     print(f"sweep: wrote {', '.join(files)} in {out}", file=sys.stderr)
     if bad:
@@ -849,6 +849,26 @@ def main(argv=None) -> int:
               f"{bad[0]['error']}", file=sys.stderr)
         return 1
     return 0
+
+
+def _finite_or_none(obj):
+    """``obj`` with every float that is not finite (NaN, ±inf) replaced by None, in dicts, lists
+    and tuples at any depth."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    return obj
+
+
+def strict_json(obj) -> str:
+    """sweep.json's text: strict JSON, which jq and JavaScript read (they refuse the bare NaN
+    and Infinity of ``json.dumps``' default). A figure that is not finite is null there: the
+    decay rate of a run shorter than 15 s (NaN), the theta error of a run that stopped (inf),
+    the stable share of a grid point where no draw finished; sweep.csv keeps nan and inf."""
+    return json.dumps(_finite_or_none(obj), indent=1, default=str, allow_nan=False)
 
 
 def _num(row: dict, key: str) -> float:
