@@ -169,6 +169,22 @@ def test_resume_drops_failed_rows_and_reads_the_earlier_layout(tmp_path):
     assert prepare_resume(g, keys + ["stopped", "wall_s"]) == {0, 3}
     rows = {r["id"]: r for r in csv.DictReader(open(g, newline=""))}
     assert rows["0"]["stop_reason"] == "run stopped at t = 0.1 s" and rows["0"]["error"] == ""
+    # ... also in a file without the figures' columns (no wall_s): the exception's own line
+    # ('NameError: ...') or 'task lost:' says it was no run; an empty t_end too
+    h = tmp_path / "no_wall_s.csv"
+    h.write_text("id,draw,diverged,stopped,error\n"
+                 "0,0,True,True,run stopped at t = 0.1 s (sample 100): plant: H(q) indefinite\n"
+                 "1,0,True,True,FileNotFoundError: no such scenario\n"
+                 "2,0,True,True,task lost: KilledWorker: worker died\n3,0,False,False,\n"
+                 "4,0,True,True,ParameterError: eps: must be >= 0\n")
+    assert prepare_resume(h, keys + ["stopped"]) == {0, 3}
+    rows = {r["id"]: r for r in csv.DictReader(open(h, newline=""))}
+    assert rows["0"]["stop_reason"].startswith("run stopped at t = 0.1 s")
+    assert rows["0"]["error"] == "" and rows["0"]["diverged"] == "True"
+    e = tmp_path / "no_t_end.csv"
+    e.write_text("id,draw,diverged,t_end,error\n0,0,True,0.1,run stopped at t = 0.1 s\n"
+                 "1,0,True,,the worker could not start\n")
+    assert prepare_resume(e, keys + ["t_end"]) == {0}
 
 
 def test_robustness_per_grid_point(tmp_path):

@@ -37,6 +37,7 @@ import itertools
 import json
 import math
 import os
+import re
 import sys
 import textwrap
 import time
@@ -195,11 +196,19 @@ def failed(row: dict) -> bool:
     return bool(row.get("error"))
 
 
+# an exception's one line, as the task guard wrote it: "FileNotFoundError: ..." (a run's own
+# stop reason begins "run stopped at")
+_EXCEPTION_LINE = re.compile(r"^\w+(Error|Exception):")
+
+
 def _old_failed(row: dict) -> bool:
     """A row of the earlier layout that was a failed task, not a run: those rows were written
-    without the run's figures (no wall_s), and a lost task's error began with 'task lost:'."""
+    without the run's figures (an empty wall_s or t_end), a lost task's error began with
+    'task lost:', and a task's exception was its one line, 'NameError: ...'. A file without
+    the figures' columns is judged by the error's text alone."""
     err = row.get("error") or ""
-    return bool(err) and (err.startswith("task lost:") or row.get("wall_s", None) == "")
+    return bool(err) and (err.startswith("task lost:") or bool(_EXCEPTION_LINE.match(err))
+                          or row.get("wall_s", None) == "" or row.get("t_end", None) == "")
 
 
 def prepare_resume(path: Path, keys: list) -> set:
