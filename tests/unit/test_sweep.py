@@ -271,3 +271,27 @@ def test_sweep_json_is_strict_json_with_null_for_what_is_not_finite():
                             "half_life_s": None, "t_end": 3.0, "diverged": True,
                             "stop_reason": ""}]
     assert out["n"] == [1, None]
+
+
+def test_the_robustness_histogram_holds_the_finite_positive_errors(tmp_path, monkeypatch):
+    """robustness.png (one grid point): the histogram is of log10 of the draws' largest theta
+    errors that are finite and > 0; a run with none (inf, NaN, an empty cell, 0) is not in it."""
+    import matplotlib.axes
+
+    from flexarm_tools.sim.sweep import draw_robustness
+    seen = []
+    real_hist = matplotlib.axes.Axes.hist
+
+    def hist(self, x, *a, **kw):
+        seen.append(np.asarray(x, float))
+        return real_hist(self, x, *a, **kw)
+    monkeypatch.setattr(matplotlib.axes.Axes, "hist", hist)
+    rows = [{"id": i, "theta_err_max_last_s": v} for i, v in
+            enumerate([1e-3, float("inf"), float("nan"), "", 0.0, 0.2, None])]
+    summary = robustness(rows, [])
+    assert draw_robustness(rows, summary, tmp_path, "t") == ["robustness.png", "robustness.svg"]
+    assert len(seen) == 1
+    np.testing.assert_allclose(seen[0], [-3, math.log10(0.2)])
+    seen.clear()
+    draw_robustness(rows[1:5], robustness(rows[1:5], []), tmp_path, "t")
+    assert seen == []                      # no finite error: no histogram (the figure is drawn)

@@ -549,9 +549,8 @@ def draw_robustness(rows: list, summary: dict, out: Path, title: str) -> list[st
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    err = np.array([_num(r, "theta_err_max_last_s") if r.get("theta_err_max_last_s") != ""
-                    else np.inf for r in rows])
-    err = np.where(np.isnan(err), np.inf, err)
+    # _num: NaN for an empty cell (a run with no finite error); the histogram shows the rest
+    err = np.array([_num(r, "theta_err_max_last_s") for r in rows], float)
     fin = err[np.isfinite(err) & (err > 0)]
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     if len(fin):
