@@ -295,3 +295,15 @@ def test_the_robustness_histogram_holds_the_finite_positive_errors(tmp_path, mon
     seen.clear()
     draw_robustness(rows[1:5], robustness(rows[1:5], []), tmp_path, "t")
     assert seen == []                      # no finite error: no histogram (the figure is drawn)
+
+
+def test_the_sweep_modules_keep_to_100_characters_a_line():
+    """The project's line width (100) in the sweep's two modules (their docstring and task row
+    had lines of 106 to 126 characters)."""
+    from pathlib import Path
+
+    from flexarm_tools.sim import sweep, sweep_tasks
+    for mod in (sweep, sweep_tasks):
+        lines = Path(mod.__file__).read_text(encoding="utf-8").splitlines()
+        long = [(i + 1, len(ln)) for i, ln in enumerate(lines) if len(ln) > 100]
+        assert not long, f"{Path(mod.__file__).name}: (line, characters) {long}"

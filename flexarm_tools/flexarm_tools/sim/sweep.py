@@ -16,13 +16,13 @@ what it had and ``--resume`` runs only the missing tasks. A task that gives no r
 its workers, or an exception in it, e.g. a worker that cannot read the scenario) is a row with
 its one-line ``error`` and no verdict: it is left out of the maps and the robustness share,
 ``--resume`` runs it again, and the sweep exits 1 after writing everything else. A run that
-diverged is a result (``diverged``, why it stopped in ``stop_reason``), not an error. At the end: DIR/sweep.json (the spec,
-every row, the robustness summary; strict JSON, null for a figure that is not finite, which
-sweep.csv keeps as nan or inf), DIR/decay.png/.svg (oscillation energy against time), for two
-swept axes the stability maps DIR/map_<figure>.png/.svg (decay rate, theta error RMS, diverged),
-and for draws DIR/robustness.png/.svg with the line "stable in 97 % of 200 draws with ...": with
-swept parameters one such line per grid point (and one distribution per point in the figure),
-then the pooled one.
+diverged is a result (``diverged``, why it stopped in ``stop_reason``), not an error. At the
+end: DIR/sweep.json (the spec, every row, the robustness summary; strict JSON, null for a figure
+that is not finite, which sweep.csv keeps as nan or inf), DIR/decay.png/.svg (oscillation energy
+against time), for two swept axes the stability maps DIR/map_<figure>.png/.svg (decay rate,
+theta error RMS, diverged), and for draws DIR/robustness.png/.svg with the line "stable in 97 %
+of 200 draws with ...": with swept parameters one such line per grid point (and one distribution
+per point in the figure), then the pooled one.
 
 Per task (sim/sweep_tasks.py): decay rate sigma of the elastic oscillation energy (slope of ln E
 over 5 s windows from 5 s on) and its half-life, theta error RMS over the last half and its
@@ -286,9 +286,10 @@ def result_keys(specs: list) -> list:
     return (["id", "draw"] + [f"param_{k}" for k in s["params"]]
             + [f"latency_{k}" for k in (s["latency"] or {})]
             + [f"mismatch_{k}" for k in s["mismatch"]]
-            + ["diverged", "model_invalid", "lambda_min_H0_controller", "stopped", "t_end", "theta_err_max_last_s",
-               "theta_err_rms_last_half", "decay_rate_per_s", "half_life_s", "energy_5_10s",
-               "energy_last_5s", "peak_tau1", "peak_tau2", "wall_s", "stop_reason", "error"])
+            + ["diverged", "model_invalid", "lambda_min_H0_controller", "stopped", "t_end",
+               "theta_err_max_last_s", "theta_err_rms_last_half", "decay_rate_per_s",
+               "half_life_s", "energy_5_10s", "energy_last_5s", "peak_tau1", "peak_tau2",
+               "wall_s", "stop_reason", "error"])
 
 
 class Progress:

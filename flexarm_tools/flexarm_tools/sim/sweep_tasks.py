@@ -16,8 +16,9 @@ A task spec:
 
 Stability verdict (``diverged``): the run stopped (the plant's H(q) lost positive definiteness,
 a non-finite state, the controller's model failed) or the largest joint tracking error over the
-last second exceeds DIVERGED_THETA_ERR. The report's runs stay below 1e-2 rad after 1 s. Why a run stopped
-is its ``stop_reason``; ``error`` is left to the sweep for a task that gave no result at all.
+last second exceeds DIVERGED_THETA_ERR. The report's runs stay below 1e-2 rad after 1 s. Why a
+run stopped is its ``stop_reason``; ``error`` is left to the sweep for a task that gave no result
+at all.
 """
 from __future__ import annotations
 
@@ -185,7 +186,8 @@ def run_task(spec: dict) -> dict:
     else:
         res = simulate(scen, log_every=every, controller_model=ctrl_model)
     log = res.log
-    out = {"id": spec["id"], "draw": spec.get("draw", 0), **{f"param_{k}": v for k, v in spec.get("params", {}).items()},
+    out = {"id": spec["id"], "draw": spec.get("draw", 0),
+           **{f"param_{k}": v for k, v in spec.get("params", {}).items()},
            **{f"mismatch_{k}": v for k, v in spec.get("mismatch", {}).items()},
            **{f"latency_{k}": v for k, v in (latency or {}).items()}}
     col = {c: i for i, c in enumerate(COLUMNS)}
