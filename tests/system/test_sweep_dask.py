@@ -101,9 +101,10 @@ def test_sweep_through_scheduler_survives_a_killed_worker(tmp_path):
         deadline = time.monotonic() + 5            # milliseconds when released
 
         def held() -> list:
+            # keys flexarm-sweep-ID-PID-TOKEN (TOKEN: the sweep's call, hex)
             written = {f"flexarm-sweep-{i}-{sweep.pid}" for i in _ids(out / "sweep.csv")}
             return [k for keys in watcher.has_what().values() for k in keys
-                    if str(k) in written]
+                    if str(k).rsplit("-", 1)[0] in written]
         while held() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert sweep.poll() is None and not held(), held()

@@ -307,3 +307,30 @@ def test_the_sweep_modules_keep_to_100_characters_a_line():
         lines = Path(mod.__file__).read_text(encoding="utf-8").splitlines()
         long = [(i + 1, len(ln)) for i, ln in enumerate(lines) if len(ln) > 100]
         assert not long, f"{Path(mod.__file__).name}: (line, characters) {long}"
+
+
+def _eps_of(spec):
+    return {"id": spec["id"], "eps": spec["params"]["eps"]}
+
+
+def test_two_calls_on_one_client_get_their_own_results():
+    """execute() twice back to back on one Dask client, the same ids with other parameters (as
+    bench's rounds, or a second sweep): each call gets its own tasks' results. The keys were
+    id and pid only, and a result is released asynchronously: the second call bound to keys not
+    yet released and got the first call's results (most of 20 tries). An in-process cluster (a
+    thread worker) on 127.0.0.1."""
+    import logging
+
+    from dask.distributed import Client, LocalCluster
+
+    from flexarm_tools.sim.sweep import execute
+    first = make_specs("paper-3.2-constant", {}, [parse_param("eps=1,2,3")], 0, 0, [])
+    second = make_specs("paper-3.2-constant", {}, [parse_param("eps=4,5,6")], 0, 0, [])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, host="127.0.0.1",
+                      protocol="tcp://", dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        for _ in range(10):
+            for specs, want in ((first, [1, 2, 3]), (second, [4, 5, 6])):
+                rows = []
+                execute(specs, rows.append, client, func=_eps_of)
+                assert sorted((r["id"], r["eps"]) for r in rows) == list(enumerate(want))

@@ -41,6 +41,7 @@ import re
 import sys
 import textwrap
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -373,8 +374,12 @@ def execute(specs: list, on_result, client=None, func=run_task) -> None:
             on_result(_guarded(func, s))
         return
     from dask.distributed import as_completed
+    # a token of this call in the keys: fut.release() below is asynchronous, so a second call
+    # on the client right after (bench's rounds, another sweep of the same ids) could bind to
+    # a key not yet released and get that task's old result
+    token = uuid.uuid4().hex
     futures = client.map(_guarded, [func] * len(specs), specs, pure=False,
-                         key=[f"flexarm-sweep-{s['id']}-{os.getpid()}" for s in specs])
+                         key=[f"flexarm-sweep-{s['id']}-{os.getpid()}-{token}" for s in specs])
     spec_of = {f.key: s for f, s in zip(futures, specs)}
     for fut in as_completed(futures):
         try:
