@@ -9,7 +9,9 @@ One task per combination (every grid point times every draw), submitted to a Das
 default a LocalCluster with one worker process per core on 127.0.0.1, created and closed by the
 sweep itself; ``--scheduler ADDRESS`` uses a running cluster (docs/analysis.md: how to start
 ``dask scheduler`` and ``dask worker`` on several machines). Workers import the core, never ROS.
-A worker that dies mid-task is replaced by the scheduler and its task re-run elsewhere.
+When a worker dies mid-task the scheduler runs its task again on another worker (it replaces no
+worker: a nanny restarts a dead worker process, a LocalCluster's or, by default, that of
+``dask worker``).
 
 Results stream to DIR/sweep.csv as tasks finish (one flushed line each), so a killed sweep keeps
 what it had and ``--resume`` runs only the missing tasks. A task that gives no result (lost with
