@@ -239,14 +239,23 @@ def test_realtime_run_csv_keeps_every_state_sample_and_marks_commands(repo_root,
     """Issue 12 item 9: a real-time run.csv has a row for every state sample the recording
     holds (none dropped), and command_fresh = 1 exactly where the recording has the
     effort_command answering it."""
-    from flexarm_tools.recording.reader import pair_by_stamp, records
     out = tmp_path / "rt"
-    r = subprocess.run(["bash", str(repo_root / "scripts" / "run"), "--scenario",
-                        "paper-3.1-constant", "--mode", "realtime", "--rate", repr(RT_RATE),
-                        "--discretization", "sampled", "--duration", "2", "--out", str(out),
-                        "--domain-id", str(ros_domain_id)],
+    r = subprocess.run(_realtime_run(repo_root, out, ros_domain_id, 2),
                        capture_output=True, text=True, timeout=600)
     assert (out / "run.csv").is_file(), r.stderr
+    _rows_match_recording(out)
+
+
+def _realtime_run(repo_root, out, domain, duration) -> list:
+    return ["bash", str(repo_root / "scripts" / "run"), "--scenario", "paper-3.1-constant",
+            "--mode", "realtime", "--rate", repr(RT_RATE), "--discretization", "sampled",
+            "--duration", str(duration), "--out", str(out), "--domain-id", str(domain)]
+
+
+def _rows_match_recording(out) -> np.ndarray:
+    """run.csv against run.mcap: a row per recorded state sample, command_fresh = 1 exactly
+    where the effort command answering it was recorded; returns run.csv's command_fresh."""
+    from flexarm_tools.recording.reader import pair_by_stamp, records
     header, data = read_csv(out / "run.csv")
     assert header[-1] == "command_fresh" and set(np.unique(data[:, -1])) <= {0.0, 1.0}
     smp = pair_by_stamp(records(out / "run.mcap"))
@@ -255,3 +264,46 @@ def test_realtime_run_csv_keeps_every_state_sample_and_marks_commands(repo_root,
     assert len(data) == states.sum() > rt_samples(1.0)
     assert int(data[:, -1].sum()) == int((states & answered).sum())
     np.testing.assert_array_equal(data[:, 1:3], smp.values["joint_states"]["position"][states])
+    return data[:, -1]
+
+
+def test_realtime_run_csv_marks_the_samples_a_paused_controller_did_not_answer(
+        repo_root, tmp_path, ros_domain_id):
+    """Issue 12 item 9 where it matters: the controller stopped (SIGSTOP) for 0.5 s of a
+    real-time run. The plant goes on sampling; run.csv keeps those samples, marked
+    command_fresh = 0, and matches the recording row for row as above."""
+    import json
+    import os
+    import signal
+    import time
+    out = tmp_path / "rt"
+    p = subprocess.Popen(_realtime_run(repo_root, out, ros_domain_id, 4),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while "starting" not in _text(out / "plant.log"):
+            assert p.poll() is None and time.monotonic() < deadline, p.communicate()[0]
+            time.sleep(0.05)
+        time.sleep(1.0)                         # the loop runs: answered samples first
+        ctrl = json.loads((out / "pids.json").read_text())["controller"]
+        os.kill(ctrl, signal.SIGSTOP)
+        time.sleep(0.5)
+        os.kill(ctrl, signal.SIGCONT)
+        p.communicate(timeout=600)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    fresh = _rows_match_recording(out)
+    stale = np.flatnonzero(fresh == 0)
+    # 0.5 s at 250 Hz is 125 samples; the controller also needs a few to catch up
+    assert stale.size >= 0.4 * RT_RATE, f"{stale.size} samples without a command"
+    assert fresh[:stale[0]].sum() > 0.5 * RT_RATE, "no answered samples before the pause"
+    assert 0 < stale[0] and stale[-1] < len(fresh) - 1
+
+
+def _text(path) -> str:
+    try:
+        return path.read_text(errors="replace")
+    except OSError:
+        return ""
