@@ -20,7 +20,8 @@ then acts over period k + D); the answer to sample k acts from tick k m + D on, 
 applies a command from its first tick at or after its arrival (issue 8), so with m > 1 a period
 of the map can hold two torques. ``predict``: the controller answers the state its model
 predicts D ticks ahead under the torques in flight (`Controller.predict`, the delay compensation
-of scripts/simulate --predict and the node's predict_periods).
+of scripts/simulate --predict and the node's predict_periods). More than `MAX_IN_FLIGHT`
+answers in flight are not modelled: the verdict is then "not judged" (``Verdict.not_judged``).
 
 The limit moves with the configuration through lambda_min(H) (SPEC §7: the direct law at
 10 kHz has rho = 0.99996 at the end equilibrium of theta_d = [-45 deg, 0] but 8.9 at
@@ -41,6 +42,10 @@ CANDIDATE_RATES = (100.0, 200.0, 250.0, 500.0, 1000.0, 2000.0, 2500.0, 4000.0, 5
                    10000.0, 12500.0, 20000.0, 25000.0, 40000.0, 50000.0, 100000.0)
 POINTS_ALONG = 8
 FD_STEP = 1e-7
+# the most answers in flight the map carries (its state is 20 + 2 ceil(D / m) values, each point
+# costs that many map evaluations and a dense eigenvalue problem of that size, an unstable
+# verdict up to ~18 such sets of points): beyond it the verdict is "not judged" (`Verdict`)
+MAX_IN_FLIGHT = 64
 
 
 @dataclass
@@ -61,19 +66,27 @@ class Verdict:
     other_discretization_stable: bool | None = None
     ticks_per_sample: int = 1                  # m: driver ticks per controller sample
     predict: bool = False                      # the answers are for the predicted state
+    not_judged: str = ""                       # why there are no points: the map cannot model it
 
     @property
     def rho_max(self) -> float:
         return max((p.rho for p in self.points), default=float("nan"))
 
     @property
+    def judged(self) -> bool:
+        return not self.not_judged
+
+    @property
     def stable(self) -> bool:
-        return self.rho_max < 1.0
+        """Judged stable (a verdict not judged is neither stable nor unstable: `judged`)."""
+        return self.judged and self.rho_max < 1.0
 
     def worst(self) -> Point:
         return max(self.points, key=lambda p: p.rho)
 
     def message(self) -> str:
+        if not self.judged:
+            return f"pre-flight: not judged: {self.not_judged}"
         w = self.worst()
         m, d = self.ticks_per_sample, self.delay_periods
         head = f"pre-flight: law {self.law} {self.discretization} at {self.rate_hz:g} Hz"
@@ -221,13 +234,21 @@ def check(scenario, delay_periods: int = 0, advise: bool = True, arm=model_arm,
     closed over (default: the controller's own model; scripts/simulate passes the simulated
     plant). ``delay_periods``: the command delay D in driver ticks, ``ticks_per_sample`` m of
     them per controller sample, ``predict``: answers for the predicted state (module
-    docstring). The advice keeps m and D (in periods, not seconds)."""
+    docstring). The advice keeps m and D (in periods, not seconds). More than `MAX_IN_FLIGHT`
+    answers in flight (ceil(D / m)): a verdict without points, ``not_judged`` says why (the
+    map's cost grows with the cube of them; it is not computed)."""
     c = scenario.controller
     d, m = int(delay_periods), int(ticks_per_sample)
     if d < 0 or m < 1 or (predict and not d):
         raise ValueError(f"delay_periods {delay_periods!r}, ticks_per_sample "
                          f"{ticks_per_sample!r}, predict {predict!r}: need D >= 0, m >= 1, "
                          "a delay to predict over")
+    if in_flight(d, m) > MAX_IN_FLIGHT:
+        why = (f"{d} ticks of command delay, beyond the {MAX_IN_FLIGHT} the map models" if m == 1
+               else f"{d} driver ticks of command delay ({in_flight(d, m)} controller samples "
+                    f"in flight), beyond the {MAX_IN_FLIGHT} the map models")
+        return Verdict(c.rate_hz, c.discretization, c.law, d, [], ticks_per_sample=m,
+                       predict=bool(predict), not_judged=why)
     v = Verdict(c.rate_hz, c.discretization, c.law, d, _radii(scenario, d, arm, m, predict),
                 ticks_per_sample=m, predict=bool(predict))
     if advise and not v.stable:

@@ -76,3 +76,20 @@ def test_run_strict_refuses_the_direct_law_at_1kHz_before_any_node_starts(tmp_pa
     line = refused(r, "run", "direct at 1000 Hz", "stable from")
     assert ("feedback command" in line and "real-time delay" in line) == (mode == "realtime")
     assert not any((tmp_path / "r").iterdir())        # no params.yaml, no node log
+
+
+def test_simulate_names_a_delay_it_cannot_judge_and_runs(tmp_path):
+    """--delay-periods 2000: 2000 answers in flight, beyond the 64 the map models (its cost
+    grows with them: this took hours before the run started). One WARNING line, also with
+    --quiet and --strict (which refuses a run judged unstable; this one is not judged), and the
+    run goes on to its end."""
+    r = cli(SIMULATE, *SAMPLED_1KHZ, "--delay-periods", "2000", "--strict",
+            "--out", str(tmp_path))
+    assert "Traceback" not in r.stderr + r.stdout, r.stderr
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("simulate: WARNING: pre-flight: not judged: 2000 ticks"), lines
+    assert "beyond the 64" in lines[0] and "--strict" in lines[0]
+    _, data = read_csv(tmp_path / "run.csv")
+    assert data.shape[0] == 51

@@ -147,3 +147,39 @@ def test_with_the_feedback_command_the_line_says_what_was_judged(capsys):
     line = capsys.readouterr().err.strip()
     assert "stable" in line and "1000 Hz" in line and "feedback command" in line
     assert "the delay (2 periods)" in line and "500 Hz" in line and "not modelled" in line
+
+
+@pytest.mark.parametrize("delay,m,words", [
+    (2000, 1, ["2000 ticks of command delay", "beyond the 64"]),
+    (300, 4, ["300 driver ticks", "75 controller samples in flight", "beyond the 64"])])
+def test_a_delay_beyond_what_the_map_models_is_not_judged(monkeypatch, capsys, delay, m, words):
+    """The map's state carries the ceil(D / m) answers in flight: 2000 ticks at 10 kHz were a
+    4020-value state, dense eigenvalues at 9 points, ~18 times over for an unstable verdict's
+    advice (hours before the run). Beyond 64 in flight the verdict is "not judged", without
+    building the map, and the command line says so in one WARNING line (even --quiet) and
+    runs: --strict refuses a run judged unstable, as a check that is not possible it runs."""
+    from types import SimpleNamespace
+    from flexarm_controller import preflight as own
+
+    def built(*a, **k):
+        raise AssertionError("the map was built")
+    monkeypatch.setattr(own, "_radii", built)
+    s = load_scenario("paper-3.2-sine").with_overrides(rate_hz=10000.0, discretization="sampled")
+    v = preflight.check(s, delay, ticks_per_sample=m)
+    assert not v.judged and not v.stable and not v.points
+    assert v.message().startswith("pre-flight: not judged: ")
+    for w in words:
+        assert w in v.not_judged, (w, v.not_judged)
+    for strict in (True, False):
+        args = SimpleNamespace(strict=strict, quiet=True, no_preflight=False)
+        kw = dict(delay_periods=delay)
+        if m > 1:
+            kw["controller_rate_hz"] = 10000.0 / m
+        assert preflight.run_check(s, args, "simulate", **kw) is None
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(
+            "simulate: WARNING: pre-flight: not judged: "), lines
+        assert ("--strict refuses only a run judged unstable" in lines[0]) == strict
+    # at the bound the map is built (and judged)
+    with pytest.raises(AssertionError, match="the map was built"):
+        preflight.check(s, 64)

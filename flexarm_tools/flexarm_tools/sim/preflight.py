@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import math
 
-from flexarm_controller.preflight import (CANDIDATE_RATES, Point, Verdict,  # noqa: F401
-                                          check_points, equilibrium, spectral_radius_at)
+from flexarm_controller.preflight import (CANDIDATE_RATES, MAX_IN_FLIGHT,  # noqa: F401
+                                          Point, Verdict, check_points, equilibrium,
+                                          spectral_radius_at)
 from flexarm_controller.preflight import check as _check
 
 
@@ -80,7 +81,9 @@ def add_arguments(p) -> None:
     """--strict / --no-preflight (scripts/simulate and scripts/run)."""
     p.add_argument("--strict", action="store_true",
                    help="refuse to start (exit 2) when the pre-flight stability check finds the "
-                        "sampled loop unstable (default: warn and run)")
+                        "sampled loop unstable (default: warn and run); a run the check cannot "
+                        "judge (a delay beyond the "
+                        f"{MAX_IN_FLIGHT} periods in flight it models) is named so and runs")
     p.add_argument("--no-preflight", action="store_true",
                    help="skip the pre-flight stability check (one-sample spectral radius)")
 
@@ -89,8 +92,10 @@ def run_check(scenario, args, prog: str, delay_periods: int = 0,
               controller_rate_hz: float | None = None, predict: bool = False,
               note: str = "") -> int | None:
     """The check as the command-line tools run it: prints one line to stderr; returns 2 when
-    ``--strict`` and unstable (the caller exits with it), else None. ``controller_rate_hz``: a
-    multi-rate run's controller rate, when its plain effort is held over its own period, so
+    ``--strict`` and unstable (the caller exits with it), else None. A check that is not
+    possible, or a verdict not judged (a delay beyond the map's `MAX_IN_FLIGHT`), is a WARNING
+    line even with ``--quiet`` and the run goes on, also with ``--strict``.
+    ``controller_rate_hz``: a multi-rate run's controller rate, when its plain effort is held over its own period, so
     the map is one controller sample (as the controller node judges itself), instead of the
     scenario's (the driver's) rate; ``delay_periods``: the command delay in driver ticks (the
     torques in flight are part of the map), ``predict``: the answers are for the state
@@ -111,6 +116,13 @@ def run_check(scenario, args, prog: str, delay_periods: int = 0,
     if v.stable:
         if not getattr(args, "quiet", False):
             print(f"{prog}: {v.message()}{note}", file=sys.stderr)
+        return None
+    if not v.judged:
+        # as a check that is not possible: said even with --quiet, and the run goes on, also
+        # with --strict (it refuses a run judged unstable; this one is not judged either way)
+        print(f"{prog}: WARNING: {v.message()}; the run goes on unchecked"
+              f"{' (--strict refuses only a run judged unstable)' if args.strict else ''}",
+              file=sys.stderr)
         return None
     print(f"{prog}: {'ERROR' if args.strict else 'WARNING'}: {v.message()}{note}"
           f"{'' if args.strict else ' (--strict refuses such a run)'}", file=sys.stderr)
