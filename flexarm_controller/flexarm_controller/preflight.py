@@ -32,6 +32,7 @@ every point is stable, and whether the other discretization is stable at the cho
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -227,6 +228,16 @@ def _radii(scenario, delay_periods: int, arm, m: int = 1, predict: bool = False)
             for label, t, z in pts]
 
 
+def _ticks(name: str, value) -> int:
+    """A whole number of driver ticks (2 or 2.0), else ValueError naming it: a fractional delay
+    is the caller's to turn into ticks (a command acts from the first tick at or after its
+    arrival: flexarm_tools.sim.preflight.delay_ticks), never truncated here (1.5 was 1)."""
+    if (isinstance(value, bool) or not isinstance(value, numbers.Real)
+            or not math.isfinite(value) or value != int(value)):
+        raise ValueError(f"{name}: must be a whole number of driver ticks, got {value!r}")
+    return int(value)
+
+
 def check(scenario, delay_periods: int = 0, advise: bool = True, arm=model_arm,
           ticks_per_sample: int = 1, predict: bool = False) -> Verdict:
     """The pre-flight verdict of ``scenario`` (law, discretization and rate as configured: the
@@ -238,7 +249,7 @@ def check(scenario, delay_periods: int = 0, advise: bool = True, arm=model_arm,
     answers in flight (ceil(D / m)): a verdict without points, ``not_judged`` says why (the
     map's cost grows with the cube of them; it is not computed)."""
     c = scenario.controller
-    d, m = int(delay_periods), int(ticks_per_sample)
+    d, m = _ticks("delay_periods", delay_periods), _ticks("ticks_per_sample", ticks_per_sample)
     if d < 0 or m < 1 or (predict and not d):
         raise ValueError(f"delay_periods {delay_periods!r}, ticks_per_sample "
                          f"{ticks_per_sample!r}, predict {predict!r}: need D >= 0, m >= 1, "

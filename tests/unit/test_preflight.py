@@ -183,3 +183,28 @@ def test_a_delay_beyond_what_the_map_models_is_not_judged(monkeypatch, capsys, d
     # at the bound the map is built (and judged)
     with pytest.raises(AssertionError, match="the map was built"):
         preflight.check(s, 64)
+
+
+def test_a_delay_that_is_not_a_whole_number_of_ticks_is_refused_not_truncated():
+    """check() counts the delay in driver ticks; 1.5 was int()-ed to 1, a verdict one tick short
+    (the 1 kHz sampled law takes 1 tick, not 2: a stable verdict for a loop that diverges).
+    The command line turns a fractional --delay-periods into the ticks it acts after
+    (delay_ticks: ceil, the first tick at or after the arrival); check() refuses anything
+    else, naming it, and a prediction is over a whole number of ticks only."""
+    from flexarm_tools.sim.command_path import CommandPath
+    from flexarm_tools.sim.latency import LatencyModel
+    from flexarm_msgs_cfg.params import ParameterError
+    s = load_scenario("paper-3.2-sine").with_overrides(rate_hz=1000.0, discretization="sampled")
+    for name, kw in (("delay_periods", dict(delay_periods=1.5)),
+                     ("delay_periods", dict(delay_periods=float("nan"))),
+                     ("ticks_per_sample", dict(delay_periods=1, ticks_per_sample=2.5))):
+        with pytest.raises(ValueError, match=name):
+            preflight.check(s, advise=False, **kw)
+    assert not preflight.check(s, 2.0, advise=False).stable          # 2.0 is 2 ticks
+    ticks = preflight.path_model(s, CommandPath(latency=LatencyModel(1.5)))["delay_periods"]
+    assert not preflight.check(s, ticks, advise=False).stable       # 1.5 acts after 2 ticks
+    for lat in (LatencyModel(2.5), LatencyModel(2, jitter_periods=0.5),
+                LatencyModel(2, late_fraction=0.1)):
+        with pytest.raises(ParameterError, match="predict"):
+            CommandPath(latency=lat, predict=True)
+    CommandPath(latency=LatencyModel(2.0), predict=True)

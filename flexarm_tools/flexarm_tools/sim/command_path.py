@@ -91,6 +91,13 @@ class CommandPath:
                 raise ParameterError(f"{name}: must be a finite number >= 0, got {v!r}")
         if self.controller_rate_hz is not None:
             check_rate(self.controller_rate_hz, "controller_rate")
+        lat = self.latency
+        if self.predict and (lat.jitter_periods or lat.late_fraction
+                             or lat.delay_periods != int(lat.delay_periods)):
+            # the prediction runs over a whole number of ticks (run_command_path): 2.5 was
+            # rounded to 2 while the answer acts 3 ticks on
+            raise ParameterError(f"predict: needs a fixed whole number of delay_periods (no "
+                                 f"jitter, no late answers), got {lat.describe()}")
 
     @property
     def plain(self) -> bool:
