@@ -55,6 +55,10 @@ CASES = [
     ("sweep-curves-negative", "sweep",
      SWEEP + ["--curves", "-1", "--out", "{tmp}/s"],
      ["--curves", "-1"]),
+    # the draws of a delay are whole periods: 0.5:0.7 has none (was numpy's traceback)
+    ("sweep-latency-delay-not-whole", "sweep",
+     SWEEP + ["--draws", "2", "--latency", "delay_periods=0.5:0.7", "--out", "{tmp}/s"],
+     ["--latency delay_periods", "0.5:0.7", "whole numbers"]),
     # nothing listens on loopback port 1: refused at once, not after Dask's 30-70 s of retries
     ("sweep-scheduler-nothing-listening", "sweep",
      SWEEP + ["--scheduler", "tcp://127.0.0.1:1", "--out", "{tmp}/s"],

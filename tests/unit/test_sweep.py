@@ -108,7 +108,8 @@ def test_draws_of_the_latency_model():
         by_draw.setdefault(s["draw"], []).append((key, s["seed"]))
     assert all(v[0] == v[1] for v in by_draw.values())
     assert len({v[0][1] for v in by_draw.values()}) == 6          # a seed of its own per draw
-    for bad in ("delay_periods=5", "late_fraction=0:2", "jitter=0:1", "delay_periods=3:1"):
+    for bad in ("delay_periods=5", "late_fraction=0:2", "jitter=0:1", "delay_periods=3:1",
+                "delay_periods=0.5:0.7", "delay_periods=0:2.5"):
         with pytest.raises(ParameterError):
             parse_latency_draw(bad)
     assert robustness([{"diverged": False}], [], lat)["text"] == (

@@ -64,7 +64,7 @@ LATENCY_PARAMS = {
 STRING_PARAMS = {"command": ("effort", "feedback")}
 # latency-model entries a draw may pick at random (--latency NAME=lo:hi)
 LATENCY_DRAWS = {
-    "delay_periods": "fixed command delay, periods (an integer in [lo, hi])",
+    "delay_periods": "fixed command delay, periods (an integer in [lo, hi], both whole)",
     "late_fraction": "fraction of the answers 1-10 periods late",
     "jitter_periods": "uniform extra delay in [0, jitter) periods",
 }
@@ -157,6 +157,11 @@ def parse_latency_draw(text: str):
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi <= top):
         raise ParameterError(f"--latency {name}: need 0 <= lo <= hi <= {top:g}, got "
                              f"{rng_text!r}")
+    if name == "delay_periods" and (lo != int(lo) or hi != int(hi)):
+        # the draws are whole periods (make_specs): 0.5:0.7 holds none (numpy's "low >= high"
+        # traceback), 0.5:2.5 would quietly be 1:2
+        raise ParameterError(f"--latency delay_periods: lo and hi must be whole numbers of "
+                             f"periods (the draws are), got {rng_text!r}")
     return name, lo, hi
 
 
