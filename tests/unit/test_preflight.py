@@ -208,3 +208,20 @@ def test_a_delay_that_is_not_a_whole_number_of_ticks_is_refused_not_truncated():
         with pytest.raises(ParameterError, match="predict"):
             CommandPath(latency=lat, predict=True)
     CommandPath(latency=LatencyModel(2.0), predict=True)
+
+
+@pytest.mark.parametrize("jitter,late,named,not_named", [
+    (0.0, 0.3, ["the late answers", "are not modelled"], ["jitter"]),
+    (0.5, 0.0, ["the jitter", "is not modelled"], ["late answers"]),
+    (0.5, 0.3, ["the jitter and the late answers", "are not modelled"], [])])
+def test_the_note_names_only_what_the_map_leaves_out(jitter, late, named, not_named):
+    """--late-fraction alone said "the jitter and the late answers ... are not modelled" of a
+    run without jitter: the note names what was given."""
+    from flexarm_tools.sim.command_path import CommandPath
+    from flexarm_tools.sim.latency import LatencyModel
+    s = load_scenario("paper-3.2-sine")
+    note = preflight.path_model(s, CommandPath(latency=LatencyModel(1.0, jitter, late)))["note"]
+    for w in named:
+        assert w in note, (w, note)
+    for w in not_named:
+        assert w not in note, (w, note)

@@ -67,10 +67,13 @@ def path_model(scenario, path) -> dict:
     if lat.delay_periods != delay_ticks(lat) and not lat.jitter_periods:
         note = (f" (--delay-periods {lat.delay_periods:g}: a command acts from the first tick "
                 "at or after its arrival)")
-    if lat.jitter_periods or lat.late_fraction:
+    extra = ((["the jitter"] if lat.jitter_periods else [])
+             + (["the late answers"] if lat.late_fraction else []))
+    if extra:      # only what was given: --late-fraction alone has no jitter to speak of
+        verb = "adds to it and is" if extra == ["the jitter"] else "add to it and are"
         note = (f" (judged at the shortest delay every answer has, {delay_ticks(lat)} "
-                f"period(s) of the driver: the jitter and the late answers of "
-                f"{lat.describe()} add to it and are not modelled)")
+                f"period(s) of the driver: {' and '.join(extra)} of {lat.describe()} {verb} "
+                "not modelled)")
     # with no delay in ticks the run predicts nothing (run_command_path), and neither may the
     # check: check() refuses a prediction without a delay, and that left the run unjudged
     return dict(delay_periods=delay_ticks(lat), controller_rate_hz=path.controller_rate_hz,
