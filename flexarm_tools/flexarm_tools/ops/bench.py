@@ -6,7 +6,6 @@ figures the best run is given too (``*_best``), a steadier estimate on a shared 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -19,6 +18,7 @@ import numpy as np
 
 from flexarm_msgs_cfg.scenario import load_scenario
 
+from ..cli_args import OneLineParser
 from ..sim.simulation import build, simulate
 
 TARGETS = {  # key: (comparison, target, unit)
@@ -335,7 +335,7 @@ def _check_json_path(path: Path) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="scripts/bench", description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="scripts/bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", required=True, metavar="PATH", help="write the figures here")
     p.add_argument("--only", choices=("offline", "plant", "controller", "delay", "sweep",
                                       "ros", "estimator", "soak"),

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from flexarm_msgs_cfg import contract
 
+from ..cli_args import OneLineParser
 from . import lifetime
 from .launcher import DomainLock, find_root, install_env, node_command, stop_process
 
@@ -312,7 +313,7 @@ def run(quick: bool = False, repeats: int | None = None) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m flexarm_tools.ops.bench_ros")
+    p = OneLineParser(prog="python -m flexarm_tools.ops.bench_ros")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--pingpong", choices=("executor", "raw", "events"), help=argparse.SUPPRESS)
     p.add_argument("--role", choices=("ping", "pong"), help=argparse.SUPPRESS)

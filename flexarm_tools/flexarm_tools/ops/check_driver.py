@@ -50,6 +50,8 @@ import numpy as np
 from flexarm_msgs_cfg import cdr, contract
 from flexarm_msgs_cfg.robot import JOINT_NAMES, MODE_NAMES
 
+from ..cli_args import OneLineParser
+
 PASS, WARN, FAIL, SKIP = "PASS", "WARN", "FAIL", "SKIP"
 JOINT_STATE_TYPE = contract.TOPICS["joint_states"].type
 STATE_TOPICS = ("joint_states", "elastic_states")
@@ -466,7 +468,7 @@ def check_diagnostics(pubs, msgs) -> Check:
 
 # ------------------------------------------------------------------------------ running
 def _build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="check_driver",
         description="Listen to a running flexarm driver (or the simulated plant) and check it "
                     "against the hardware contract of docs/hardware.md. Sends nothing, unless "

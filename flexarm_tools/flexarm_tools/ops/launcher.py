@@ -48,7 +48,6 @@ Exit code 0 if both nodes ended cleanly and (lock-step) every sample has a row; 
 """
 from __future__ import annotations
 
-import argparse
 import fcntl
 import json
 import math
@@ -66,6 +65,7 @@ from flexarm_msgs_cfg import contract
 from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.sensor_config import load_sensors
 
+from ..cli_args import OneLineParser
 from . import lifetime
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
@@ -707,7 +707,7 @@ def _controller_rate_refusal(args, rate: float) -> int | None:
 
 def main(argv=None) -> int:
     from ..sim.cli_simulate import resolve, scenario_arguments
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="scripts/run",
         description="Run a flexarm scenario through the ROS 2 nodes (plant and controller as "
                     "separate processes) and write run.csv like scripts/simulate.")

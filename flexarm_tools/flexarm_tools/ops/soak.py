@@ -62,7 +62,6 @@ them to inject faults into the same set-up).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -75,6 +74,7 @@ import yaml
 
 from flexarm_msgs_cfg import contract
 
+from ..cli_args import OneLineParser
 from . import lifetime
 # the controller's rate, shared with scripts/run (its default and its check)
 from .launcher import (CONTROLLER_RATE_MAX, controller_rate_error,  # noqa: F401
@@ -825,7 +825,7 @@ def run_soak(out: Path, domain_id: int, duration: float = 600.0, rate: float = 1
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="scripts/soak", description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(prog="scripts/soak", description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration", type=float, default=600.0, help="s of real time (default 600)")
     ap.add_argument("--rate", type=float, default=1000.0, help="control rate in Hz (1000)")
     ap.add_argument("--scenario", default="paper-3.2-sine")

@@ -697,8 +697,8 @@ def _recover_topic(writer: BagWriter, channel: Channel, schemas: Dict[int, Schem
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Command line: ``python -m flexarm_tools.recording.mcap_io recover SRC DST``."""
-    import argparse
-    parser = argparse.ArgumentParser(prog='python -m flexarm_tools.recording.mcap_io',
+    from ..cli_args import OneLineParser
+    parser = OneLineParser(prog='python -m flexarm_tools.recording.mcap_io',
                                      description='MCAP file tools.')
     commands = parser.add_subparsers(dest='command', required=True)
     repair = commands.add_parser(

@@ -25,7 +25,6 @@ without one is refused (exit 2), never plotted with a default robot.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -38,6 +37,7 @@ from flexarm_msgs_cfg import contract
 from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.robot import RobotModel
 
+from ..cli_args import OneLineParser
 from . import reader, runfiles
 from .reader import RecordingError
 
@@ -607,7 +607,7 @@ def plot_run(run, out=None, animate_arm=False, scale=None, fps=20) -> list:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="scripts/plot",
         description="Plot a flexarm run (the report's Bild 3.2-3.21: coordinates against the "
                     "desired ones, errors, velocities, torques, elastic energy) as PNG and SVG, "

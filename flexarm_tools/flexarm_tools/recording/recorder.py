@@ -26,6 +26,7 @@ import bisect
 import time
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
+from flexarm_tools.cli_args import OneLineParser
 from flexarm_tools.recording.mcap_io import BagWriter
 from flexarm_tools.recording.reader import METADATA_NAME
 from flexarm_tools.recording.recorded_topics import DEFAULT_TOPICS, Every, parse_topic, stamp_ns
@@ -209,7 +210,7 @@ def sched_priority(text: str) -> int:
 
 
 def parse_args(args: Sequence[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog=NAME, description='Record topics into one rosbag2-style MCAP file.')
     parser.add_argument('-o', '--output', default='run.mcap', help='output .mcap file')
     parser.add_argument('--topics', nargs='+', type=parse_topic,

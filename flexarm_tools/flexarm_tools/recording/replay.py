@@ -30,6 +30,7 @@ from flexarm_msgs_cfg import cdr
 from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.scenario import load_scenario
 
+from ..cli_args import OneLineParser
 from . import reader, runfiles
 
 
@@ -208,7 +209,7 @@ def _time_msg(ns: int):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="scripts/replay", description=__doc__.split("\n\n")[0],
+    p = OneLineParser(prog="scripts/replay", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("mcap", help="a run.mcap (scripts/run, scripts/simulate or the recorder)")

@@ -17,6 +17,7 @@ from flexarm_msgs_cfg.sensor_config import load_sensors
 from flexarm_msgs_cfg.scenario import (DISCRETIZATION_NAMES, LAW_NAMES, PAPER_SCENARIOS,
                                        check_overrides, load_scenario)
 
+from ..cli_args import OneLineParser
 from ..precheck import checkpoint
 from ..recording import runfiles
 from . import preflight
@@ -115,15 +116,6 @@ def resolve_path(args) -> CommandPath:
                            clock_horizon=args.clock_horizon)
     except ParameterError as exc:
         raise ParameterError(_as_option(exc)) from None
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse with the project's bad-input rule: one line on stderr, exit code 2 (argparse
-    itself prints the usage block first)."""
-
-    def error(self, message):
-        print(f"{self.prog}: {message} (see --help)", file=sys.stderr)
-        raise SystemExit(2)
 
 
 def check_out(out: Path) -> None:

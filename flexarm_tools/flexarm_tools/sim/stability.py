@@ -9,7 +9,6 @@ of docs/nodes.md; shorter runs).
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -21,6 +20,7 @@ import numpy as np
 
 from flexarm_msgs_cfg.scenario import load_scenario
 
+from ..cli_args import OneLineParser
 from .command_path import CommandPath, run_command_path, theta_error_last
 from .latency import LatencyModel
 
@@ -212,7 +212,7 @@ def _series(rows, law):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m flexarm_tools.sim.stability",
+    p = OneLineParser(prog="python -m flexarm_tools.sim.stability",
                                 description="The stability region of the command path: table "
                                             "(CSV, Markdown) and figure (PNG).")
     p.add_argument("--duration", type=float, default=5.0, metavar="S",

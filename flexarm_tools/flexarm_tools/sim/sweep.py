@@ -50,7 +50,7 @@ import numpy as np
 
 from flexarm_msgs_cfg.params import ParameterError
 
-from .cli_simulate import OneLineParser
+from ..cli_args import OneLineParser
 from .sweep_tasks import (PARAMS, ROBOT_ENTRIES, ROBOT_GROUPS, build_scenario,  # noqa: F401
                           decay, run_task)
 
