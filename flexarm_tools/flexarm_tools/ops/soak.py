@@ -63,6 +63,7 @@ them to inject faults into the same set-up).
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -854,8 +855,10 @@ def main(argv=None) -> int:
                          "controller reads, as scripts/run --sensors (docs/estimator.md)")
     ap.add_argument("--json", default=None, help="also write the summary here")
     args = ap.parse_args(argv)
-    if not args.duration > 0 or not args.rate > 0:
-        ap.error("--duration and --rate must be > 0")
+    for name in ("duration", "rate"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            ap.error(f"--{name} must be a finite number > 0, got {v:g}")
     if args.controller_rate is not None:
         why = controller_rate_error(args.controller_rate, args.rate)
         if why:
