@@ -28,3 +28,25 @@ def test_the_sweep_bench_refuses_to_time_failed_tasks(monkeypatch):
     with pytest.raises(RuntimeError, match=r"8 of 8 tasks failed.*id 0: FileNotFoundError: "
                                            r"paper-3.2-constant.yaml: no such file"):
         sweep_figures(quick=True)
+
+
+def test_a_group_that_cannot_measure_keeps_the_other_figures(monkeypatch, tmp_path, capsys):
+    """scripts/bench: a group's RuntimeError (the refusal above) is one line naming the group,
+    exit code 1, and the JSON still holds what the other groups measured (before: a traceback,
+    and the minutes of figures measured before it were lost)."""
+    import json
+
+    from flexarm_tools.ops import bench
+
+    def refused(quick):
+        raise RuntimeError("8 of 8 tasks failed\n(the first, id 0: FileNotFoundError)")
+    monkeypatch.setattr(bench, "sweep_figures", refused)
+    monkeypatch.setattr(bench, "plant_tick_us", lambda n: {"plant_tick_us_median": 12.5})
+    out = tmp_path / "b.json"
+    code = bench.main(["--json", str(out), "--only", "plant", "--only", "sweep"])
+    res = json.loads(out.read_text())
+    err = capsys.readouterr().err
+    assert code == 1 and res["plant_tick_us_median"] == 12.5
+    assert res["not_measured"] == {"sweep": "8 of 8 tasks failed (the first, id 0: "
+                                            "FileNotFoundError)"}
+    assert err.count("\n") == 1 and "--only sweep not measured: 8 of 8 tasks failed" in err

@@ -267,8 +267,12 @@ def soak_figures(duration: float = 600.0, multirate_duration: float = 60.0,
 
 
 def run(which: set[str], quick: bool = False, plot_path=None, soak_duration: float = 600.0) -> dict:
+    """The figures of the groups in ``which``. A group that cannot measure (RuntimeError: e.g.
+    a sweep whose tasks failed) is named in ``not_measured`` with why, and the other groups go
+    on, so the figures already measured are kept."""
     res: dict = {}
-    if "offline" in which:
+
+    def offline():
         d = 5.0 if quick else 20.0
         res["offline_rtf_paper"], res["offline_rtf_paper_best"] = offline_rtf(
             "paper-3.2-sine", 10000, "direct", d)
@@ -276,32 +280,48 @@ def run(which: set[str], quick: bool = False, plot_path=None, soak_duration: flo
             "paper-3.2-sine", 1000, "sampled", d)
         res["controller_update_us_median"] = controller_update_us()
         res["controller_feedback_us_median"] = controller_update_us(feedback=True)
-    if "plant" in which:
-        res.update(plant_tick_us(1000 if quick else 5000))
-    if "controller" in which:
+
+    def controller():
         # the controller node's Python per state and per answer, no DDS (bench_controller.py)
         from .bench_controller import figures as controller_figures
         res.update(controller_figures(5000 if quick else 20000))
-    if "delay" in which:
+
+    def delay():
         # the command path offline (issue 8): paper-3.2-sine, 1 kHz, sim/stability.py
         from ..sim.stability import bench_figures
         res.update(bench_figures(5.0 if quick else 20.0))
-    if "sweep" in which:
-        res.update(sweep_figures(quick))
-    if "estimator" in which:
+
+    def estimator():
         from ..sim.estimator_figures import figures
         res.update(figures(duration=5.0 if quick else 20.0,
                            latency_duration=3.0 if quick else 10.0, plot_path=plot_path))
-    if "soak" in which:
-        res.update(soak_figures(60.0 if quick else soak_duration, 20.0 if quick else 60.0,
-                                say=lambda m: print(f"bench: {m}", file=sys.stderr, flush=True)))
-    if "ros" in which:
+
+    def ros():
         try:
             from . import bench_ros
         except ImportError as exc:   # the ROS part of the tool set is not installed
             res["ros_error"] = str(exc)
         else:
             res.update(bench_ros.run(quick=quick))
+
+    groups = {
+        "offline": offline,
+        "plant": lambda: res.update(plant_tick_us(1000 if quick else 5000)),
+        "controller": controller,
+        "delay": delay,
+        "sweep": lambda: res.update(sweep_figures(quick)),
+        "estimator": estimator,
+        "soak": lambda: res.update(soak_figures(
+            60.0 if quick else soak_duration, 20.0 if quick else 60.0,
+            say=lambda m: print(f"bench: {m}", file=sys.stderr, flush=True))),
+        "ros": ros,
+    }
+    for name, measure in groups.items():
+        if name in which:
+            try:
+                measure()
+            except RuntimeError as exc:
+                res.setdefault("not_measured", {})[name] = " ".join(str(exc).split())
     return res
 
 
@@ -367,7 +387,10 @@ def main(argv=None) -> int:
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(res, indent=1))
     print_table(res)
-    return 0
+    failed = res.get("not_measured", {})
+    for group, why in failed.items():        # the figures of the other groups are written
+        print(f"bench: --only {group} not measured: {why}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
