@@ -6,6 +6,10 @@ figures the best run is given too (``*_best``), a steadier estimate on a shared 
 """
 from __future__ import annotations
 
+from . import lifetime as _lifetime
+
+_lifetime.tie_spawned_child(__name__)   # in a spawned Dask worker: dies with this process
+
 import json
 import os
 import platform

@@ -98,6 +98,44 @@ def descendants(pid: int) -> dict:
     return out
 
 
+def arm(parent: int, sig: int) -> None:
+    """In the child: the kernel sends ``sig`` to this process when its parent exits; if the
+    parent is not ``parent`` any more (it died before the signal was armed: the signal would
+    never come), exit at once (128 + sig). Also what a Dask worker of scripts/sweep runs at its
+    start (sim/worker_lifetime.py)."""
+    import ctypes
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+        err = ctypes.get_errno()
+        sys.stderr.write(f"lifetime: prctl(PR_SET_PDEATHSIG) failed: {os.strerror(err)}\n")
+        os._exit(1)
+    if os.getppid() != parent:
+        # the parent is gone already (it died before the signal was armed): do not start
+        os._exit(128 + int(sig))
+
+
+PARENT_ENV = "FLEXARM_LIFETIME_PARENT"
+
+
+def tie_spawned_child(module_name: str) -> None:
+    """First thing of a main module whose process spawns multiprocessing children (the workers
+    of a Dask LocalCluster: scripts/sweep, scripts/bench). multiprocessing's spawn imports the
+    parent's main module as ``__mp_main__`` in every child before it unpickles anything (before
+    Dask's own watch of its parent, or a worker preload, runs: seconds later on a loaded
+    machine), so there the child arms SIGKILL for when its parent exits (even by kill -9), or
+    exits at once if the parent, whose PID the parent left in the environment, is gone already.
+    In the parent (``__main__``) it only leaves that PID."""
+    if module_name == "__main__":
+        os.environ[PARENT_ENV] = str(os.getpid())
+    elif module_name == "__mp_main__":
+        try:
+            parent = int(os.environ.get(PARENT_ENV, ""))
+        except ValueError:
+            parent = os.getppid()
+        arm(parent, signal.SIGKILL)
+        os.environ[PARENT_ENV] = str(os.getpid())   # for a child of its own
+
+
 def _exec_tied(argv) -> None:
     """The wrapper: ``PARENT SIG -- cmd...``."""
     parent, sig = int(argv[0]), int(argv[1])
@@ -105,15 +143,7 @@ def _exec_tied(argv) -> None:
     if not cmd:
         sys.stderr.write("lifetime: no command\n")
         os._exit(2)
-    import ctypes
-    libc = ctypes.CDLL(None, use_errno=True)
-    if libc.prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0) != 0:
-        err = ctypes.get_errno()
-        sys.stderr.write(f"lifetime: prctl(PR_SET_PDEATHSIG) failed: {os.strerror(err)}\n")
-        os._exit(1)
-    if os.getppid() != parent:
-        # the parent is gone already (it died before the signal was armed): do not start
-        os._exit(128 + sig)
+    arm(parent, sig)
     try:
         os.execvp(cmd[0], cmd)
     except OSError as exc:

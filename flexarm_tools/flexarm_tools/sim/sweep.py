@@ -33,6 +33,10 @@ exceeds 0.05 rad).
 """
 from __future__ import annotations
 
+from ..ops import lifetime as _lifetime
+
+_lifetime.tie_spawned_child(__name__)   # in a spawned Dask worker: dies with this process
+
 import argparse
 import csv
 import itertools
@@ -356,9 +360,12 @@ def local_cluster(workers: int | None = None):
     warnings.filterwarnings("ignore", message="Port 8787 is already in use")
 
     from dask.distributed import LocalCluster
+    # preload: each worker process is tied to this one (sim/worker_lifetime.py: SIGKILLed by
+    # the kernel when this process ends, even by kill -9)
     return LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1,
                         processes=True, host="127.0.0.1", dashboard_address=None,
-                        silence_logs=logging.ERROR)
+                        silence_logs=logging.ERROR,
+                        preload=["flexarm_tools.sim.worker_lifetime"])
 
 
 def _probe_scheduler(address: str, timeout: float = 5.0) -> None:
