@@ -243,3 +243,132 @@ def test_ctrl_c_of_scripts_run_stops_every_node_cleanly(repo_root, tmp_path, ros
         assert "Traceback" not in (out / f"{name}.log").read_text(errors="replace"), name
     # complete without recover: more than the first of the two seconds it ran
     assert len(recorded_states(out / "run.mcap")) > rt_samples(1.0)
+
+
+# ---------------------------------------------------------------------------- every launcher
+# For each script that starts processes: started with small arguments, polled until its
+# children run (ready(out, tree) on its process tree), SIGKILLed; no process of the tree taken
+# just before the kill may be alive 2 s later. scripts/run is above (with its recording);
+# check_driver, replay, simulate and plot start no process (bash exec's Python); ros2run exec's
+# the node (the script's PID is the node's, it has no child).
+def _cmdlines(tree: dict) -> list:
+    out = []
+    for p in tree:
+        try:
+            out.append(Path(f"/proc/{p}/cmdline").read_bytes().replace(b"\0", b" ")
+                       .decode(errors="replace"))
+        except OSError:
+            pass
+    return out
+
+
+def _running(*names, count: int = 1):
+    """ready(): each of ``names`` in the command line of ``count`` processes of the tree."""
+    def ready(out, tree):
+        lines = _cmdlines(tree)
+        return all(sum(n in ln for ln in lines) >= count for n in names)
+    return ready
+
+
+def _sweep_ready(out, tree):
+    """Both workers are up (Dask spawns them: multiprocessing's spawn_main) and computing."""
+    return _running("spawn_main", count=2)(out, tree) and _rows(out / "sweep.csv") >= 1
+
+
+def _rows(path: Path) -> int:
+    try:
+        return max(0, len(path.read_text().splitlines()) - 1)
+    except OSError:
+        return 0
+
+
+def _demo_ready(out, tree):
+    return _running("plant_node", "controller_node", "recorder_node")(out, tree) \
+        and _plant_started(out / "demo")
+
+
+LAUNCHERS = {
+    # the three real-time nodes of a soak (recorder, controller, plant)
+    "soak": (lambda out, d: ["soak", "--duration", "20", "--out", str(out / "soak"),
+                             "--domain-id", str(d)],
+             _running("recorder_node", "controller_node", "plant_node")),
+    # bench's ROS group: controller and plant nodes
+    "bench-ros": (lambda out, d: ["bench", "--only", "ros", "--quick", "--json",
+                                  str(out / "bench.json")],
+                  _running("plant_node", "controller_node")),
+    # bench's sweep group: killed as the LocalClusters' worker processes are spawned (before
+    # Dask's own watch of the parent runs in them)
+    "bench-sweep": (lambda out, d: ["bench", "--only", "sweep", "--quick", "--json",
+                                    str(out / "bench.json")],
+                    _running("spawn_main")),
+    # a sweep on a LocalCluster of two workers, killed while they start, and while they compute
+    # (tasks enough to be running at the kill)
+    "sweep-starting": (lambda out, d: ["sweep", "--scenario", "paper-3.2-constant", "--param",
+                                       "eps=1e-6:1e-4:400:log", "--workers", "2",
+                                       "--out", str(out)],
+                       _running("spawn_main")),
+    "sweep": (lambda out, d: ["sweep", "--scenario", "paper-3.2-constant", "--param",
+                              "eps=1e-6:1e-4:400:log", "--workers", "2", "--out", str(out)],
+              _sweep_ready),
+    # demo: scripts/run (launcher and nodes) as a child of the demo script
+    "demo": (lambda out, d: ["demo", "--mode", "realtime", "--duration", "60",
+                             "--domain-id", str(d)],
+             _demo_ready),
+}
+
+
+@pytest.mark.parametrize("name", list(LAUNCHERS))
+def test_kill_9_of_a_launcher_leaves_no_descendant(name, repo_root, tmp_path, ros_domain_id):
+    argv, ready = LAUNCHERS[name]
+    argv = argv(tmp_path, ros_domain_id)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(ros_domain_id),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FLEXARM_DEMO_OUT=str(tmp_path / "demo"))
+    log = open(tmp_path / "launcher.log", "w")
+    p = subprocess.Popen(["bash", str(repo_root / "scripts" / argv[0]), *argv[1:]], env=env,
+                         stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path)
+    tree = {}
+    try:
+        deadline = time.monotonic() + START_S
+        while not ready(tmp_path, lifetime.descendants(p.pid)):
+            if p.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"scripts/{argv[0]}: its children did not start "
+                                     f"(exit {p.poll()}):\n"
+                                     f"{(tmp_path / 'launcher.log').read_text()[-3000:]}")
+            time.sleep(0.1)
+        tree = lifetime.descendants(p.pid)
+        assert tree
+        p.kill()                                   # SIGKILL of the script
+        p.wait(30)
+        left = survivors(tree)
+        assert not left, (f"alive {GRACE_S:g} s after kill -9 of scripts/{argv[0]}:\n"
+                          f"{describe(left)}")
+    finally:
+        kill_all(tree)
+        kill_all(lifetime.descendants(p.pid) if p.poll() is None else {})
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        log.close()
+
+
+def test_scripts_ros2run_execs_the_node(repo_root, ros_domain_id):
+    """ros2run leaves nothing to kill: it exec's the node (the script's PID is the node's, no
+    child of its own), so a kill of it is a kill of the node."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(ros_domain_id),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    p = subprocess.Popen(["bash", str(repo_root / "scripts" / "ros2run"), "flexarm_controller",
+                          "controller_node"], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + START_S
+        while "controller_node" not in " ".join(_cmdlines({p.pid: None})):
+            assert p.poll() is None and time.monotonic() < deadline, p.poll()
+            time.sleep(0.1)
+        tree = lifetime.descendants(p.pid)
+        p.kill()
+        p.wait(30)
+        assert not survivors(tree), describe(tree)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
