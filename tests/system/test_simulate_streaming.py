@@ -59,11 +59,18 @@ def test_absurd_runs_refused_in_one_line(tmp_path, args, needs):
     assert "Traceback" not in r.stderr and not (tmp_path / "x" / "run.csv").exists()
 
 
-def test_mcap_kept_in_memory_is_refused_with_the_memory_it_needs(tmp_path, monkeypatch):
-    from flexarm_msgs_cfg.params import ParameterError
+def test_mcap_is_streamed_too_not_refused_for_the_memory_of_its_rows(tmp_path, monkeypatch):
+    """run.mcap no longer keeps every sample's row: a run whose rows would not fit in memory
+    (1 MB available, 2.16 MB of rows) is not refused and writes run.csv and a complete
+    run.mcap, every sample's six messages."""
+    from flexarm_tools.recording import reader
     from flexarm_tools.sim import simulation
     monkeypatch.setattr(simulation, "memory_available", lambda: 1 << 20)
     scen = load_scenario("paper-3.2-sine").with_overrides(duration=1.0)
-    with pytest.raises(ParameterError, match=r"run.mcap's every sample of 10,001 rows .* "
-                                             r"would need 0\.00216 GB"):
-        streaming.StreamedRun(tmp_path, scen, 1, keep_all=True)
+    run = streaming.StreamedRun(tmp_path, scen, 1, keep_all=True)
+    res = simulate(scen, sink=run)
+    run.finish(res.error)
+    assert reader.order_problems(tmp_path / "run.mcap") == []
+    counts = reader.topic_counts(tmp_path / "run.mcap")
+    assert counts["/joint_states"] == counts["/clock"] == 10_001
+    assert len(read_csv(tmp_path / "run.csv")[1]) == 10_001

@@ -2,6 +2,7 @@
 refused with the memory or clock they would need."""
 import math
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -41,6 +42,75 @@ def test_streaming_memory_does_not_grow_with_duration(monkeypatch):
     in_memory = 80_001 * ROW_BYTES
     assert peaks[1] < in_memory / 4, peaks
     assert peaks[1] < 1.2 * peaks[0] + (1 << 20), peaks
+
+
+def _messages(path):
+    """(topic, log time, publish time, bytes) of every message of an MCAP, in file order."""
+    from mcap.reader import make_reader
+    with open(path, "rb") as fh:
+        return [(c.topic, m.log_time, m.publish_time, m.data)
+                for _s, c, m in make_reader(fh).iter_messages(log_time_order=False)]
+
+
+def _read_everywhere(path) -> int:
+    """Messages of ``path``: in log-time order without overlapping chunks, deserialized by
+    rosbags and decoded by mcap-ros2-support, both the same number."""
+    from mcap_ros2.reader import read_ros2_messages
+    from rosbags.highlevel import AnyReader
+    from flexarm_tools.recording import reader
+    assert reader.order_problems(path) == []
+    with AnyReader([Path(path)]) as rd:
+        n = sum(1 for conn, _, raw in rd.messages() if rd.deserialize(raw, conn.msgtype))
+    assert n == sum(1 for m in read_ros2_messages(str(path)) if m.ros_msg is not None) > 0
+    return n
+
+
+def test_default_run_with_mcap_memory_does_not_grow_with_duration(tmp_path, monkeypatch):
+    """scripts/simulate's default (run.csv and run.mcap, every sample): run.mcap is written as
+    the rows arrive, so peak memory is the same for a run four times as long (the summary's
+    rows capped at SUMMARY_ROWS, here 1000, as past 226 MB of them), and the files are complete,
+    in order and readable."""
+    pytest.importorskip("mcap_ros2")
+    from flexarm_tools.sim import streaming
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 2000)
+    monkeypatch.setattr(streaming, "SUMMARY_ROWS", 1000)
+
+    def run(duration, out):
+        out.mkdir()
+        run = streaming.StreamedRun(out, _scenario(duration), 1, keep_all=True)
+        res = simulate(_scenario(duration), sink=run)
+        run.finish(res.error)
+        assert res.error == ""
+
+    run(0.1, tmp_path / "warm")          # compiled kernels and first imports outside the peaks
+    peaks = []
+    for duration in (2.0, 8.0):
+        tracemalloc.start()
+        run(duration, tmp_path / f"d{duration:g}")
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+    in_memory = 8001 * ROW_BYTES          # every row of the long run: 1.7 MB
+    assert peaks[1] < peaks[0] + in_memory / 4, peaks
+    for duration in (2.0, 8.0):
+        samples = simulation.sample_count(_scenario(duration))
+        n = _read_everywhere(tmp_path / f"d{duration:g}" / "run.mcap")
+        assert n > 6 * samples                # six topics a sample, markers on top
+
+
+def test_streamed_mcap_has_the_messages_of_the_whole_log(tmp_path, monkeypatch):
+    """run.mcap written chunk by chunk (chunks of 70 rows: markers every 33rd sample and the
+    applied torque cross chunk borders) holds the messages of one write of the whole log."""
+    from flexarm_tools.recording.offline_bag import write_offline_mcap
+    from flexarm_tools.sim import streaming
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 70)
+    scen = _scenario(0.5)
+    run = streaming.StreamedRun(tmp_path, scen, 1, keep_all=True)
+    res = simulate(scen, sink=run)
+    run.finish(res.error)
+    write_offline_mcap(tmp_path / "ref.mcap", scen, simulate(scen).log,
+                       simulation.period_ns(1000))
+    streamed, ref = _messages(tmp_path / "run.mcap"), _messages(tmp_path / "ref.mcap")
+    assert len(ref) > 6 * 501 and streamed == ref
 
 
 def test_a_stop_is_reported_with_the_rows_before_it():

@@ -191,7 +191,7 @@ def main(argv=None) -> int:
             print(f"simulate: command path: {path.command}, delay {path.latency.describe()}, "
                   f"controller at {path.controller_rate_hz or c.rate_hz:g} Hz (no run.mcap)",
                   file=sys.stderr)
-    # every sample is kept for run.mcap; run.csv is thinned to --log-rate
+    # run.mcap has every sample; run.csv is thinned to --log-rate
     extra, extra_summary, streamed = (), None, observer is None and path.plain
     if observer is not None and path.plain:
         from .observed_loop import ESTIMATE_COLUMNS, estimator_summary, simulate_observed
@@ -209,11 +209,7 @@ def main(argv=None) -> int:
         res = simulate(scen, every, progress=not args.quiet and scen.duration * c.rate_hz > 2e4,
                        path=path)
     else:   # the plain loop: rows go to run.csv as the run goes (bounded memory)
-        try:
-            run = StreamedRun(out, scen, every, keep_all=not args.no_mcap)
-        except ParameterError as exc:   # run.mcap's rows would not fit in memory
-            print(f"simulate: {exc}", file=sys.stderr)
-            return 2
+        run = StreamedRun(out, scen, every, keep_all=not args.no_mcap)   # run.mcap too
         try:
             res = simulate(scen, 1 if not args.no_mcap else every, sink=run,
                            progress=not args.quiet and scen.duration * c.rate_hz > 2e4)
@@ -233,11 +229,10 @@ def main(argv=None) -> int:
             "theta_error_max_last_1s_rad": theta_error_last(res.log) if len(res.log) else None,
             "driver": res.driver}
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    if not args.no_mcap:
+    if not args.no_mcap and not streamed:
         from ..recording.offline_bag import write_offline_mcap
         from .simulation import period_ns
-        write_offline_mcap(out / "run.mcap", scen, run.rows if streamed else res.log,
-                           period_ns(c.rate_hz))
+        write_offline_mcap(out / "run.mcap", scen, res.log, period_ns(c.rate_hz))
     if not args.quiet:
         print(f"simulate: {res.steps} samples in {res.wall_time:.2f} s wall "
               f"(RTF {scen.duration / max(res.wall_time, 1e-9):.1f}); wrote {out}/run.csv, "

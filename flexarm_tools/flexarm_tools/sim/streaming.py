@@ -3,9 +3,10 @@
 run.csv receives its rows chunk by chunk (the same bytes as one `runfiles.write_csv` of the
 whole log). The summary is computed from the CSV rows, every m-th of them when there are more
 than SUMMARY_ROWS (m recorded as ``summary_rows_every``), so memory stays bounded; run.mcap
-(every control sample) is written from rows kept in memory, so it is refused with the memory it
-would need when they do not fit (`simulation.check_in_memory`). Before the run, `check_disk`
-refuses outputs that would not fit on the disk.
+(every control sample) is written as the rows arrive too (`offline_bag.OfflineBag`: the same
+messages as `offline_bag.write_offline_mcap` of the whole log; in memory only the open chunk
+(1 MB) and an index entry per finished chunk).
+Before the run, `check_disk` refuses outputs that would not fit on the disk.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from flexarm_msgs_cfg.params import ParameterError
 from flexarm_msgs_cfg.scenario import Scenario
 
 from ..recording import runfiles
-from .simulation import CSV_COLUMNS, NCOL, check_in_memory, sample_count
+from .simulation import CSV_COLUMNS, NCOL, period_ns, sample_count
 
 SUMMARY_ROWS = 1 << 20          # at most this many rows (~226 MB) feed the summary
 CSV_BYTES_PER_ROW = 24 * len(CSV_COLUMNS)   # "%.17g" of a negative float with exponent: 24 chars
@@ -43,7 +44,7 @@ def check_disk(out: Path, scen: Scenario, every: int, mcap: bool) -> None:
 
 class StreamedRun:
     """The sink of `simulation.simulate` for scripts/simulate (rows at every control sample when
-    ``keep_all`` (for run.mcap), else already thinned to run.csv's rows)."""
+    ``keep_all``, written to run.mcap as they arrive, else already thinned to run.csv's rows)."""
 
     def __init__(self, out: Path, scen: Scenario, every: int, keep_all: bool):
         self.out, self.scen = out, scen
@@ -51,19 +52,22 @@ class StreamedRun:
         samples = sample_count(scen)
         csv_rows = (samples - 1) // every + 1
         self.summary_every = max(1, math.ceil(csv_rows / SUMMARY_ROWS))
-        self.all = None
-        if keep_all:
-            check_in_memory(scen, samples, "run.mcap's every sample")
-            self.all = np.empty((samples, NCOL))
         self.kept = np.empty(((csv_rows - 1) // self.summary_every + 1, NCOL))
-        self.n_in = self.n_csv = self.n_kept = self.n_all = 0
+        self.n_in = self.n_csv = self.n_kept = 0
         self._fh = open(out / "run.csv", "w")
         self._fh.write(",".join(CSV_COLUMNS) + "\n")
+        self.mcap = None
+        if keep_all:
+            from ..recording.offline_bag import OfflineBag
+            try:
+                self.mcap = OfflineBag(out / "run.mcap", scen, period_ns(scen.controller.rate_hz))
+            except BaseException:
+                self._fh.close()
+                raise
 
     def __call__(self, rows: np.ndarray) -> None:
-        if self.all is not None:
-            self.all[self.n_all:self.n_all + len(rows)] = rows
-            self.n_all += len(rows)
+        if self.mcap is not None:
+            self.mcap.write_rows(rows)
         first = (-self.n_in) % self.every          # the first row on the global thinning grid
         csv = rows[first::self.every]
         self.n_in += len(rows)
@@ -74,18 +78,17 @@ class StreamedRun:
         self.n_kept += len(keep)
         self.n_csv += len(csv)
 
-    @property
-    def rows(self) -> np.ndarray:
-        """Every sample's row (only with ``keep_all``)."""
-        return self.all[:self.n_all]
-
     def finish(self, error: str = "") -> dict:
-        """Close run.csv; write summary.json and scenario.yaml; returns the summary."""
-        self._fh.close()
+        """Close run.csv (and finish run.mcap); write summary.json and scenario.yaml; returns the
+        summary."""
+        self.close()
         extra = {"summary_rows_every": self.summary_every} if self.summary_every > 1 else {}
         return runfiles.write_summary(self.out, self.scen, self.kept[:self.n_kept], error,
                                       **extra)
 
     def close(self) -> None:
+        """Close run.csv and finish run.mcap (complete, with the rows so far). Idempotent."""
         if not self._fh.closed:
             self._fh.close()
+        if self.mcap is not None:
+            self.mcap.close()
