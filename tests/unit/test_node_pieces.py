@@ -147,6 +147,11 @@ def test_control_step_from_settings(scen, realtime):
     assert step.period_ns == MS and step.ramp_time_ns == 100 * MS
     assert sup.resume_samples == (5 if realtime else 1) and sup.stale_periods == 4
     assert sup.delta_bound == model.delta_bound             # 0: the model's
+    # the supervisor guards H(q) of the controller's model: lambda_min(H) at delta = 0 > 0
+    cm = ctrl.model
+    assert sup.model is cm and sup.h_min > 0
+    assert sup.lambda_ref == pytest.approx(min(np.linalg.eigvalsh(cm.A0 + c * cm.A1)[0]
+                                               for c in (-1.0, 1.0))) and sup.lambda_ref > 0
     assert not sup.active                                   # start_active false
     assert step.feedback == s.feedback and ctrl.t_origin == 0.0
     config = s.config_values(scen, "realtime" if realtime else "lockstep", sup)
