@@ -67,9 +67,10 @@ def _read_everywhere(path) -> int:
 
 def test_default_run_with_mcap_memory_does_not_grow_with_duration(tmp_path, monkeypatch):
     """scripts/simulate's default (run.csv and run.mcap, every sample): run.mcap is written as
-    the rows arrive, so peak memory is the same for a run four times as long (the summary's
-    rows capped at SUMMARY_ROWS, here 1000, as past 226 MB of them), and the files are complete,
-    in order and readable."""
+    the rows arrive, so peak memory is the same for a run seven times as long (the summary's
+    rows capped at SUMMARY_ROWS, here 1000, as past 226 MB of them; the open chunk of up to
+    1 MB, finished by size or by wall-clock age, may differ), and the files are complete, in
+    order and readable."""
     pytest.importorskip("mcap_ros2")
     from flexarm_tools.sim import streaming
     monkeypatch.setattr(simulation, "CHUNK_ROWS", 2000)
@@ -84,14 +85,14 @@ def test_default_run_with_mcap_memory_does_not_grow_with_duration(tmp_path, monk
 
     run(0.1, tmp_path / "warm")          # compiled kernels and first imports outside the peaks
     peaks = []
-    for duration in (2.0, 8.0):
+    for duration in (2.0, 14.0):
         tracemalloc.start()
         run(duration, tmp_path / f"d{duration:g}")
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
-    in_memory = 8001 * ROW_BYTES          # every row of the long run: 1.7 MB
-    assert peaks[1] < peaks[0] + in_memory / 4, peaks
-    for duration in (2.0, 8.0):
+    in_memory = 14_001 * ROW_BYTES        # every row of the long run: 3.0 MB
+    assert peaks[1] < peaks[0] + in_memory / 2, peaks
+    for duration in (2.0, 14.0):
         samples = simulation.sample_count(_scenario(duration))
         n = _read_everywhere(tmp_path / f"d{duration:g}" / "run.mcap")
         assert n > 6 * samples                # six topics a sample, markers on top
