@@ -64,7 +64,7 @@ def test_one_message_per_step_with_the_run_stamps(runs):
 
 def test_rosbag2_layout_and_qos_metadata(runs):
     from mcap.reader import make_reader
-    ros, _ = runs
+    ros, sim = runs
     with open(ros / "run.mcap", "rb") as fh:
         reader = make_reader(fh)
         header = reader.get_header()
@@ -84,6 +84,17 @@ def test_rosbag2_layout_and_qos_metadata(runs):
         if ch.topic in DATA_TOPICS:
             qos = yaml.safe_load(ch.metadata["offered_qos_profiles"])
             assert qos and qos[0]["reliability"] in ("reliable", 1)
+            # contract.qos("data"): volatile (a late joiner gets no backlog; rmw's
+            # DURABILITY_VOLATILE = 2); DDS discovery does not carry the writer's history, so
+            # the recorder's offered profile says "unknown" (3), never keep-all (2)
+            assert qos[0]["durability"] in ("volatile", 2), (ch.topic, qos)
+            assert qos[0]["history"] in ("keep_last", 1, "unknown", 3), (ch.topic, qos)
+    with open(sim / "run.mcap", "rb") as fh:         # the offline file: contract.qos itself
+        for ch in make_reader(fh).get_summary().channels.values():
+            if ch.topic in DATA_TOPICS:
+                qos = yaml.safe_load(ch.metadata["offered_qos_profiles"])
+                assert [(q["reliability"], q["durability"], q["history"]) for q in qos] == [
+                    ("reliable", "volatile", "keep_last")], (ch.topic, qos)
     assert "rosbag2" in meta and "serialized_metadata" in meta["rosbag2"]
 
 
