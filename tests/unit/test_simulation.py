@@ -114,6 +114,26 @@ def test_streamed_mcap_has_the_messages_of_the_whole_log(tmp_path, monkeypatch):
     assert len(ref) > 6 * 501 and streamed == ref
 
 
+def test_streamed_mcap_bytes_do_not_depend_on_the_machine_speed(tmp_path, monkeypatch):
+    """The same run gives the same run.mcap, byte for byte, on a machine that stalls: here
+    its monotonic clock jumps 2 s at every message (the live recorder finishes a chunk
+    after 1 s of wall time; written so, the chunk borders of an offline file moved with load)."""
+    from flexarm_tools.recording import mcap_io
+    from flexarm_tools.sim import streaming
+    monkeypatch.setattr(simulation, "CHUNK_ROWS", 70)
+    scen = _scenario(0.5)
+
+    def write(out):
+        out.mkdir()
+        run = streaming.StreamedRun(out, scen, 1, keep_all=True)
+        run.finish(simulate(scen, sink=run).error)
+        return (out / "run.mcap").read_bytes()
+    quiet = write(tmp_path / "quiet")
+    clock = iter(range(0, 10**15, 2 * 10**9))
+    monkeypatch.setattr(mcap_io.time, "monotonic_ns", lambda: next(clock))
+    assert write(tmp_path / "stalling") == quiet
+
+
 def test_a_stop_is_reported_with_the_rows_before_it():
     """A run that diverges stops with the status text; the rows up to the stop are kept."""
     scen = load_scenario("paper-3.2-constant").with_overrides(duration=0.5, rate_hz=2000,

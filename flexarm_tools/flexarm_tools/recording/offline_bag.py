@@ -50,6 +50,8 @@ def write_offline_mcap(path: Path, scen: Scenario, log: np.ndarray, period_ns: i
     return bag.counts
 
 
+OFFLINE_CHUNK_INTERVAL_S = 1e9          # seconds: never reached (see OfflineBag)
+
 class OfflineBag:
     """run.mcap written as the rows arrive (`write_rows`, any number of calls, in order): the
     same messages as one `write_offline_mcap` of all the rows, with only the open chunk in
@@ -70,7 +72,9 @@ class OfflineBag:
         self.names = [t[1] for t in TOPICS]
         self.k = 0                          # index of the next sample (markers every n-th)
         self.last_tau = np.zeros(2)         # torque applied over the period ending at the next
-        self._bag = BagWriter(path)
+        # chunks finished by size only: a chunk's wall-clock age (the live recorder's bound on
+        # what a kill loses) would make the file's bytes depend on the machine's speed
+        self._bag = BagWriter(path, chunk_interval=OFFLINE_CHUNK_INTERVAL_S)
         try:
             for _, name, typ, kind in TOPICS:
                 self._bag.add_topic(name, typ, contract.qos(kind))
