@@ -239,19 +239,24 @@ def params_file_arguments(args) -> list[str]:
     return files
 
 
-def ros_parameter_entries(data: dict, namespace: str = "", depth: int = 0) -> list:
+def ros_parameter_entries(data: dict, namespace: str = "", depth: int = 0,
+                          seen: set | None = None) -> list:
     """The node entries of a ROS 2 parameters file as rcl reads them: ``(node path, its
     ros__parameters)`` for ``<node>: {ros__parameters: ...}`` and for nodes nested under
     namespaces (``robot: {flexarm_plant: {ros__parameters: ...}}`` is ``/robot/flexarm_plant``).
-    Parameter values are not searched; nesting deeper than 16 levels is not a node path."""
+    Parameter values are not searched; nesting deeper than 16 levels is not a node path, and a
+    mapping met again (a YAML alias: ``a: &a {b: *a, c: *a}``) is searched once."""
+    seen = set() if seen is None else seen
     found = []
     for key, value in data.items():
-        if not isinstance(value, dict) or key == "ros__parameters" or depth >= 16:
+        if (not isinstance(value, dict) or key == "ros__parameters" or depth >= 16
+                or id(value) in seen):
             continue
+        seen.add(id(value))
         node = f"{namespace}/{str(key).strip('/')}"
         if isinstance(value.get("ros__parameters"), dict):
             found.append((node, value["ros__parameters"]))
-        found += ros_parameter_entries(value, node, depth + 1)
+        found += ros_parameter_entries(value, node, depth + 1, seen)
     return found
 
 

@@ -116,3 +116,27 @@ def test_good_scenario_as_params_file_is_refused_on_first_use(tmp_path, monkeypa
     assert precheck.check("flexarm_tools.ops.node_args", args) == precheck.BAD_INPUT
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "a scenario file, not a ROS 2 parameters file" in err
+
+
+def test_a_params_file_that_refers_to_itself_is_refused_at_once(tmp_path):
+    """YAML aliases make a short file a deep graph (level k is a mapping of four aliases of
+    level k - 1: 4^16 paths to depth 16 in 17 lines); the search for node entries visits each
+    mapping once and refuses the file (it has no ros__parameters) instead of running for hours."""
+    import threading
+
+    from flexarm_msgs_cfg.params import ParameterError
+    f = tmp_path / "loop.yaml"
+    f.write_text("l0: &l0 {x: 1}\n" + "".join(
+        f"l{k}: &l{k} {{a: *l{k - 1}, b: *l{k - 1}, c: *l{k - 1}, d: *l{k - 1}}}\n"
+        for k in range(1, 18)))
+    result = []
+
+    def check():
+        try:
+            scenario_argument(["--ros-args", "--params-file", str(f)])
+        except ParameterError as exc:
+            result.append(str(exc))
+    t = threading.Thread(target=check, daemon=True)
+    t.start()
+    t.join(60)        # without `seen`: 4^16 calls, hours (not a slow machine's seconds)
+    assert result and "not a ROS 2 parameters file" in result[0]
