@@ -297,3 +297,20 @@ def test_the_robustness_histogram_holds_the_finite_positive_errors(tmp_path, mon
     draw_robustness(rows[1:5], robustness(rows[1:5], []), tmp_path, "t")
     assert seen == []                      # no finite error: no histogram (the figure is drawn)
 
+
+
+def test_local_cluster_keeps_the_users_worker_preloads(monkeypatch):
+    """The workers' lifetime preload comes after the user's own (Dask's config
+    distributed.worker.preload), not instead of it: an explicit preload= replaces the config."""
+    import dask
+    import dask.distributed
+
+    from flexarm_tools.sim import sweep
+    got = {}
+    monkeypatch.setattr(dask.distributed, "LocalCluster", lambda **kw: got.update(kw))
+    for users in (["site.my_preload"], "site.my_preload"):
+        with dask.config.set({"distributed.worker.preload": users}):
+            sweep.local_cluster(1)
+        assert got["preload"] == ["site.my_preload", "flexarm_tools.sim.worker_lifetime"]
+    sweep.local_cluster(1)
+    assert got["preload"] == ["flexarm_tools.sim.worker_lifetime"]

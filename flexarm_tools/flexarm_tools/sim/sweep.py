@@ -359,13 +359,17 @@ def local_cluster(workers: int | None = None):
     import warnings
     warnings.filterwarnings("ignore", message="Port 8787 is already in use")
 
+    import dask
     from dask.distributed import LocalCluster
     # preload: each worker process is tied to this one (sim/worker_lifetime.py: SIGKILLed by
-    # the kernel when this process ends, even by kill -9)
+    # the kernel when this process ends, even by kill -9); after the user's own preloads
+    # (Dask's config), which an explicit preload= would otherwise replace
+    preload = dask.config.get("distributed.worker.preload", None) or []
+    preload = [preload] if isinstance(preload, str) else list(preload)
     return LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1,
                         processes=True, host="127.0.0.1", dashboard_address=None,
                         silence_logs=logging.ERROR,
-                        preload=["flexarm_tools.sim.worker_lifetime"])
+                        preload=preload + ["flexarm_tools.sim.worker_lifetime"])
 
 
 def _probe_scheduler(address: str, timeout: float = 5.0) -> None:
