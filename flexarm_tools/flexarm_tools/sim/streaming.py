@@ -88,7 +88,9 @@ class StreamedRun:
 
     def close(self) -> None:
         """Close run.csv and finish run.mcap (complete, with the rows so far). Idempotent."""
-        if not self._fh.closed:
-            self._fh.close()
-        if self.mcap is not None:
-            self.mcap.close()
+        try:
+            if not self._fh.closed:
+                self._fh.close()
+        finally:                # run.csv failing to close (a full disk) leaves run.mcap whole
+            if self.mcap is not None:
+                self.mcap.close()
