@@ -123,8 +123,8 @@ def check_in_memory(scenario: Scenario, rows: int, what: str = "the log") -> Non
         raise ParameterError(
             f"{scenario.name}: {what} of {rows:,} rows ({scenario.duration:g} s at "
             f"{scenario.controller.rate_hz:g} Hz) would need {need / 1e9:.3g} GB in memory "
-            f"({memory_available() / 1e9:.3g} GB available); stream it to disk "
-            "(scripts/simulate --no-mcap) or shorten --duration / thin with --log-rate")
+            f"({memory_available() / 1e9:.3g} GB available); shorten --duration or thin "
+            "with --log-rate")
 
 
 def simulate(scenario: Scenario, log_every: int = 1, progress: bool = False,
