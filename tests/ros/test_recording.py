@@ -298,8 +298,10 @@ def test_realtime_run_csv_marks_the_samples_a_paused_controller_did_not_answer(
         time.sleep(1.0)                         # the loop runs: answered samples first
         ctrl = json.loads((out / "pids.json").read_text())["controller"]
         os.kill(ctrl, signal.SIGSTOP)
-        time.sleep(0.5)
-        os.kill(ctrl, signal.SIGCONT)
+        try:
+            time.sleep(0.5)
+        finally:                # a stopped node would ignore its death signal for ever
+            os.kill(ctrl, signal.SIGCONT)
         p.communicate(timeout=600)
     finally:
         if p.poll() is None:

@@ -50,3 +50,9 @@ def test_a_group_that_cannot_measure_keeps_the_other_figures(monkeypatch, tmp_pa
     assert res["not_measured"] == {"sweep": "8 of 8 tasks failed (the first, id 0: "
                                             "FileNotFoundError)"}
     assert err.count("\n") == 1 and "--only sweep not measured: 8 of 8 tasks failed" in err
+    # a group that fails before others: they are measured still
+    monkeypatch.setattr(bench, "plant_tick_us", refused)
+    monkeypatch.setattr(bench, "sweep_figures", lambda quick: {"sweep_speedup": 1.8})
+    assert bench.main(["--json", str(out), "--only", "plant", "--only", "sweep"]) == 1
+    res = json.loads(out.read_text())
+    assert res["sweep_speedup"] == 1.8 and list(res["not_measured"]) == ["plant"]
