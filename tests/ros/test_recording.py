@@ -280,7 +280,7 @@ def _rows_match_recording(out) -> np.ndarray:
 
 def test_realtime_run_csv_marks_the_samples_a_paused_controller_did_not_answer(
         repo_root, tmp_path, ros_domain_id):
-    """Issue 12 item 9 where it matters: the controller stopped (SIGSTOP) for 0.5 s of a
+    """Issue 12 item 9 where it matters: the controller stopped (SIGSTOP) for 1 s of a
     real-time run. The plant goes on sampling; run.csv keeps those samples, marked
     command_fresh = 0, and matches the recording row for row as above."""
     import json
@@ -299,7 +299,7 @@ def test_realtime_run_csv_marks_the_samples_a_paused_controller_did_not_answer(
         ctrl = json.loads((out / "pids.json").read_text())["controller"]
         os.kill(ctrl, signal.SIGSTOP)
         try:
-            time.sleep(0.5)
+            time.sleep(1.0)
         finally:                # a stopped node would ignore its death signal for ever
             os.kill(ctrl, signal.SIGCONT)
         p.communicate(timeout=600)
@@ -308,11 +308,13 @@ def test_realtime_run_csv_marks_the_samples_a_paused_controller_did_not_answer(
             p.kill()
             p.wait()
     fresh = _rows_match_recording(out)
-    stale = np.flatnonzero(fresh == 0)
-    # 0.5 s at 250 Hz is 125 samples; the controller also needs a few to catch up
-    assert stale.size >= 0.4 * RT_RATE, f"{stale.size} samples without a command"
-    assert fresh[:stale[0]].sum() > 0.5 * RT_RATE, "no answered samples before the pause"
-    assert 0 < stale[0] and stale[-1] < len(fresh) - 1
+    # 1 s at 250 Hz is 250 samples. On SIGCONT the controller answers some of the states still
+    # queued for it (late, but answered: command_fresh 1, scattered through the pause), and a
+    # loaded machine leaves single samples unanswered elsewhere: 247-248 zeros in three runs
+    zeros = int((fresh == 0).sum())
+    assert zeros >= 0.4 * RT_RATE, f"{zeros} samples without a command"
+    assert fresh.sum() >= RT_RATE, f"{fresh.sum():g} answered samples in 4 s"
+    assert fresh[-int(RT_RATE // 2):].sum() > 0, "no answered sample after the pause"
 
 
 def _text(path) -> str:
