@@ -135,7 +135,10 @@ def against_fake(fault, env, tmp_path, retry_if, wait=8.0):
     """check_driver against the fake driver with ``fault``: (exit code, report, printed text).
     A second window on the same driver when ``retry_if(statuses)`` holds after the first (a
     machine stall that failed only timing checks); a driver that is slow or irregular itself
-    fails both. (The same driver: a new one would share the graph with the old one's ghost.)"""
+    fails both. When both fail only timing checks and a bare loop on this machine cannot keep
+    time either (`machine_keeps_time`), the test is skipped with both measurements: the timing
+    is not judged, the driver is neither passed nor failed by it. (The same driver: a new one
+    would share the graph with the old one's ghost.)"""
     # the driver outlives both windows: each is up to `wait` + 2 s of listening + start-up
     earlier = ""
     with running([sys.executable, FAKE, "--fault", fault, "--duration", "120"], env) as drv:
@@ -144,9 +147,38 @@ def against_fake(fault, env, tmp_path, retry_if, wait=8.0):
             window.mkdir()
             rc, rep, out = check_driver(env, window, wait=wait)
             assert drv.poll() is None, drv.stdout.read()
-            if attempt == 2 or not retry_if(statuses(rep)):
+            if not retry_if(statuses(rep)):
+                return rc, rep, earlier + out
+            st = statuses(rep)
+            only_timing = {c for c, v in st.items() if v == "FAIL"} == timing_fails(st)
+            if attempt == 2 and only_timing:
+                keeps, how = machine_keeps_time()
+                if not keeps:     # not the driver's timing nor the checker's: the machine's
+                    pytest.skip(f"timing not judged on this machine now: {how}; both "
+                                f"windows failed only {sorted(timing_fails(st))}")
+            if attempt == 2:
                 return rc, rep, earlier + out
             earlier = f"first window (exit {rc}), retried:\n{out}\nsecond window:\n"
+
+
+def machine_keeps_time(rate: float = 1000.0, n: int = 2000) -> tuple[bool, str]:
+    """Whether this machine wakes a bare loop (no DDS, no driver) on time at the driver's rate:
+    at most check_driver's MAX_GAP_FRACTION of the wake-ups more than half a period late (a
+    lost sample in its jitter check). On a VM whose host takes the CPU away, even this loop
+    under SCHED_FIFO woke late 9 % of the time (an idle machine, 2026-12-17)."""
+    import time
+
+    from flexarm_tools.ops.check_driver import GAP_FACTOR, MAX_GAP_FRACTION
+    period, late = 1.0 / rate, 0
+    t = time.perf_counter()
+    for _ in range(n):
+        t += period
+        time.sleep(max(0.0, t - time.perf_counter()))
+        if time.perf_counter() - t > (GAP_FACTOR - 1.0) * period:
+            late += 1
+            t = time.perf_counter()            # count each stall once, not its backlog
+    return late <= MAX_GAP_FRACTION * n, (f"{late} of {n} wake-ups of a bare {rate:g} Hz loop "
+                                          f"more than {GAP_FACTOR - 1.0:g} period late")
 
 
 def test_passes_against_good_fake_driver(src_env, tmp_path):
