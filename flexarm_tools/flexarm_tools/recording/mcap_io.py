@@ -356,21 +356,22 @@ class BagWriter:
         this old (wall clock), so a ``kill -9`` loses at most the messages written in
         the last ``chunk_interval`` seconds (plus the period at which
         :meth:`flush_if_due` is called when no messages arrive) and at most
-        ``chunk_size`` bytes of them.
+        ``chunk_size`` bytes of them. ``None``: chunks by size only (no clock read per
+        message; an offline file whose bytes must not depend on the machine's speed).
 
     Not thread-safe: call all methods from one thread.
     """
 
     def __init__(self, path: Union[str, os.PathLike], chunk_size: int = 1 << 20,
-                 compression: str = 'zstd', chunk_interval: float = 1.0):
+                 compression: str = 'zstd', chunk_interval: Optional[float] = 1.0):
         if compression not in _COMPRESSION:
             raise ValueError(f'compression must be one of {sorted(_COMPRESSION)}')
-        if chunk_size <= 0 or chunk_interval <= 0:
+        if chunk_size <= 0 or (chunk_interval is not None and chunk_interval <= 0):
             raise ValueError('chunk_size and chunk_interval must be positive')
         self.path = Path(path)
         self.chunk_size = chunk_size
         self.chunk_interval = chunk_interval
-        self._interval_ns = int(chunk_interval * _NS_PER_S)
+        self._interval_ns = None if chunk_interval is None else int(chunk_interval * _NS_PER_S)
         self._stream = open(self.path, 'wb')
         # Chunks are finished by this class (size/age bounds + stream flush), never by
         # mcap's own size check, so that every finished chunk reaches the OS at once.
@@ -440,7 +441,8 @@ class BagWriter:
         :param publish_time_ns: source time (header stamp), ns.
         """
         entry = self._topics[topic]
-        now = time.monotonic_ns()
+        timed = self._interval_ns is not None
+        now = time.monotonic_ns() if timed else 0
         if not self._pending_bytes:
             self._pending_since = now
         self._writer.add_message(entry.channel_id, log_time_ns, cdr_bytes, publish_time_ns)
@@ -451,7 +453,7 @@ class BagWriter:
             self._end_ns = log_time_ns
         self._pending_bytes += len(cdr_bytes) + _MESSAGE_RECORD_OVERHEAD
         if (self._pending_bytes >= self.chunk_size
-                or now - self._pending_since >= self._interval_ns):
+                or timed and now - self._pending_since >= self._interval_ns):
             self.flush()
 
     def add_metadata(self, name: str, data: Dict[str, str]) -> None:
@@ -464,7 +466,7 @@ class BagWriter:
         Call periodically (e.g. from a timer) so that the age bound also holds when no
         further messages arrive.
         """
-        if self._pending_bytes and (
+        if self._pending_bytes and self._interval_ns is not None and (
                 time.monotonic_ns() - self._pending_since >= self._interval_ns):
             self.flush()
             return True

@@ -50,7 +50,6 @@ def write_offline_mcap(path: Path, scen: Scenario, log: np.ndarray, period_ns: i
     return bag.counts
 
 
-OFFLINE_CHUNK_INTERVAL_S = 1e9          # seconds: never reached (see OfflineBag)
 
 class OfflineBag:
     """run.mcap written as the rows arrive (`write_rows`, any number of calls, in order): the
@@ -74,7 +73,7 @@ class OfflineBag:
         self.last_tau = np.zeros(2)         # torque applied over the period ending at the next
         # chunks finished by size only: a chunk's wall-clock age (the live recorder's bound on
         # what a kill loses) would make the file's bytes depend on the machine's speed
-        self._bag = BagWriter(path, chunk_interval=OFFLINE_CHUNK_INTERVAL_S)
+        self._bag = BagWriter(path, chunk_interval=None)
         try:
             for _, name, typ, kind in TOPICS:
                 self._bag.add_topic(name, typ, contract.qos(kind))
