@@ -225,18 +225,26 @@ _PARSED: OrderedDict = OrderedDict()
 _PARSED_MAX = 32
 
 
-def params_file_arguments(args) -> list[str]:
-    """The files given as ``--params-file FILE`` among a node's ROS arguments (after
-    ``--ros-args``, until ``--``), in order."""
-    files, ros = [], False
-    for i, a in enumerate(args):
+def ros_arguments(args):
+    """The parameter options among a node's ROS arguments (after ``--ros-args``, until
+    ``--``), in order: ``("-p", "name:=value")`` (also for ``--param``) or
+    ``("--params-file", path)``; an option's value is never read as an option itself."""
+    ros, i = False, 0
+    while i < len(args):
+        a = args[i]
         if a == "--ros-args":
             ros = True
         elif a == "--":
             ros = False
-        elif ros and a == "--params-file" and i + 1 < len(args):
-            files.append(args[i + 1])
-    return files
+        elif ros and a in ("-p", "--param", "--params-file") and i + 1 < len(args):
+            yield ("--params-file" if a == "--params-file" else "-p"), args[i + 1]
+            i += 1
+        i += 1
+
+
+def params_file_arguments(args) -> list[str]:
+    """The files given as ``--params-file FILE`` among a node's ROS arguments, in order."""
+    return [v for kind, v in ros_arguments(args) if kind == "--params-file"]
 
 
 def ros_parameter_entries(data: dict, namespace: str = "", depth: int = 0,

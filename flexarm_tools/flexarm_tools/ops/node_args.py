@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import sys
 
-from flexarm_msgs_cfg.params import (ParameterError, load_ros_parameters_file,
+from flexarm_msgs_cfg.params import (ParameterError, load_ros_parameters_file, ros_arguments,
                                      ros_parameter_entries)
 
 
@@ -22,25 +22,15 @@ def scenario_argument(args: list[str]) -> str | None:
     if none is given. A ``--params-file`` that is not a ROS 2 parameters file is refused
     (`load_ros_parameters_file`), as the node refuses it."""
     found = None
-    ros = False
-    it = iter(range(len(args)))
-    for i in it:
-        a = args[i]
-        if a == "--ros-args":
-            ros = True
-        elif a == "--":
-            ros = False
-        elif ros and a in ("-p", "--param") and i + 1 < len(args):
-            name, _, value = args[i + 1].partition(":=")
+    for kind, value in ros_arguments(args):
+        if kind == "-p":
+            name, _, value = value.partition(":=")
             if name == "scenario":
                 found = value
-            next(it, None)
-        elif ros and a == "--params-file" and i + 1 < len(args):
-            data = load_ros_parameters_file(args[i + 1])
-            for _, params in ros_parameter_entries(data):
+        else:
+            for _, params in ros_parameter_entries(load_ros_parameters_file(value)):
                 if "scenario" in params:
                     found = str(params["scenario"])
-            next(it, None)
     return found
 
 
