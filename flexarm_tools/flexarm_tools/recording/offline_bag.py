@@ -50,7 +50,6 @@ def write_offline_mcap(path: Path, scen: Scenario, log: np.ndarray, period_ns: i
     return bag.counts
 
 
-
 class OfflineBag:
     """run.mcap written as the rows arrive (`write_rows`, any number of calls, in order): the
     same messages as one `write_offline_mcap` of all the rows, with only the open chunk in
