@@ -14,6 +14,7 @@ import json
 import subprocess
 import sys
 import textwrap
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -140,23 +141,23 @@ def against_fake(fault, env, tmp_path, retry_if, wait=8.0):
     is not judged, the driver is neither passed nor failed by it. (The same driver: a new one
     would share the graph with the old one's ghost.)"""
     # the driver outlives both windows: each is up to `wait` + 2 s of listening + start-up
-    earlier = ""
+    earlier, only_timing = "", []        # per window: its FAILs were timing checks alone
     with running([sys.executable, FAKE, "--fault", fault, "--duration", "120"], env) as drv:
         for attempt in (1, 2):
             window = tmp_path / f"window{attempt}"      # a report of its own each
             window.mkdir()
             rc, rep, out = check_driver(env, window, wait=wait)
             assert drv.poll() is None, drv.stdout.read()
-            if not retry_if(statuses(rep)):
-                return rc, rep, earlier + out
             st = statuses(rep)
-            only_timing = {c for c, v in st.items() if v == "FAIL"} == timing_fails(st)
-            if attempt == 2 and only_timing:
-                keeps, how = machine_keeps_time()
-                if not keeps:     # not the driver's timing nor the checker's: the machine's
-                    pytest.skip(f"timing not judged on this machine now: {how}; both "
-                                f"windows failed only {sorted(timing_fails(st))}")
+            if not retry_if(st):
+                return rc, rep, earlier + out
+            only_timing.append({c for c, v in st.items() if v == "FAIL"} == timing_fails(st))
             if attempt == 2:
+                if all(only_timing):
+                    keeps, how = machine_keeps_time()
+                    if not keeps:     # not the driver's timing nor the checker's: the machine's
+                        pytest.skip(f"timing not judged on this machine now: {how}; both "
+                                    f"windows failed only {sorted(timing_fails(st))}")
                 return rc, rep, earlier + out
             earlier = f"first window (exit {rc}), retried:\n{out}\nsecond window:\n"
 
@@ -166,8 +167,6 @@ def machine_keeps_time(rate: float = 1000.0, n: int = 2000) -> tuple[bool, str]:
     at most check_driver's MAX_GAP_FRACTION of the wake-ups more than half a period late (a
     lost sample in its jitter check). On a VM whose host takes the CPU away, even this loop
     under SCHED_FIFO woke late 9 % of the time (an idle machine, 2026-12-17)."""
-    import time
-
     from flexarm_tools.ops.check_driver import GAP_FACTOR, MAX_GAP_FRACTION
     period, late = 1.0 / rate, 0
     t = time.perf_counter()
